@@ -1,0 +1,208 @@
+"""The per-agent ND-MPC problem (15)-(17) as a CasADi NLP, and its parameter layout.
+
+Numbers only: the layout packs and unpacks numpy arrays, `build_nlp` returns CasADi
+expressions. Weights and radii are parameters and bounds are solver inputs, so one compiled
+solver serves every fleet with the same shape (horizon, number of other vehicles, form).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+N_WEIGHTS = 7  # rho_x, rho_y, rho_z, rho_psi, mu, sigma, lambda
+SOFT_WEIGHT_QUAD = 1e5  # per m^2 of intrusion into a safety radius
+SOFT_WEIGHT_LIN = 1e4  # per m: an exact penalty, so a feasible plan keeps zero slack
+FAR_AWAY = 1.0e4  # where an empty collision slot is parked
+
+
+class CollisionForm(StrEnum):
+    ONE_STEP = "one_step"  # the paper's (17): next position against l's extrapolated one
+    HORIZON = "horizon"  # every stage against l's broadcast predicted path, hard
+    SOFT = "soft"  # every stage, each constraint with a penalised slack
+
+
+@dataclass(frozen=True)
+class ProblemShape:
+    """What a compiled solver depends on; everything else is a runtime parameter."""
+
+    horizon: int
+    n_others: int
+    collision: CollisionForm
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.n_others < 0:
+            raise ValueError(f"n_others must be >= 0, got {self.n_others}")
+
+    @property
+    def n_u(self) -> int:
+        return 4 * self.horizon
+
+    @property
+    def n_slack(self) -> int:
+        # One slack per constraint keeps the constraint Jacobian full row rank (LICQ), which
+        # the active-set QP needs; a slack shared by several stages made it cycle.
+        return self.n_coll if self.collision is CollisionForm.SOFT else 0
+
+    @property
+    def n_x(self) -> int:
+        return self.n_u + self.n_slack
+
+    @property
+    def n_rate(self) -> int:
+        """Rate rows u_h - u_{h-1} for h >= 1."""
+        return 4 * (self.horizon - 1)
+
+    @property
+    def n_coll(self) -> int:
+        per = 1 if self.collision is CollisionForm.ONE_STEP else self.horizon
+        return self.n_others * per
+
+    @property
+    def n_g(self) -> int:
+        return self.n_rate + self.n_coll
+
+    @property
+    def key(self) -> str:
+        return f"p{self.horizon}_m{self.n_others}_{self.collision.value}"
+
+
+@dataclass(frozen=True)
+class ParamLayout:
+    """Offsets of each block in the parameter vector."""
+
+    shape: ProblemShape
+
+    @property
+    def _blocks(self) -> list[tuple[str, int]]:
+        p, m = self.shape.horizon, self.shape.n_others
+        return [
+            ("q_self", 4),
+            ("u_applied", 4),
+            ("u_prev_plan", 4 * (p - 1)),
+            ("q_leader_prev", 4),
+            ("u_leader_plan", 4 * p),
+            ("d_bar", 4),
+            ("weights", N_WEIGHTS),
+            ("q_others_prev", 4 * m),
+            ("u_others_plan", 4 * p * m),
+            ("radius", m),
+        ]
+
+    def slices(self) -> dict[str, slice]:
+        out, at = {}, 0
+        for name, n in self._blocks:
+            out[name] = slice(at, at + n)
+            at += n
+        return out
+
+    @property
+    def size(self) -> int:
+        return sum(n for _, n in self._blocks)
+
+
+def build_nlp(shape: ProblemShape):
+    """The NLP {x, p, f, g} with a Gauss-Newton Hessian of its Lagrangian.
+
+    Returns (nlp dict, hess_lag Function). The Hessian ignores constraint curvature and
+    uses J_r' J_r of the least-squares residuals, which stays positive definite where the
+    exact Hessian is indefinite (the collision constraints are concave).
+    """
+    import casadi as ca
+
+    p, m = shape.horizon, shape.n_others
+    sl = ParamLayout(shape).slices()
+    x = ca.SX.sym("x", shape.n_x)
+    par = ca.SX.sym("p", ParamLayout(shape).size)
+    U = ca.reshape(x[: shape.n_u], 4, p)
+    S = x[shape.n_u :]
+
+    def blk(name):
+        return par[sl[name]]
+
+    def move(q, u):
+        c, s = ca.cos(q[3]), ca.sin(q[3])
+        return ca.vertcat(q[0] + c * u[0] - s * u[1], q[1] + s * u[0] + c * u[1], q[2] + u[2], q[3] + u[3])
+
+    def predict(q_prev, plan):
+        """A broadcast (q_{k-1}, plan u_{k-1..k+p-2}) -> q_k and q_{k+1..k+p} (last input held)."""
+        q_now = move(q_prev, plan[:, 0])
+        path, q = [], q_now
+        for h in range(p):
+            q = move(q, plan[:, min(h + 1, p - 1)])
+            path.append(q)
+        return q_now, path
+
+    q_self = blk("q_self")
+    u_applied = blk("u_applied")
+    u_prev_plan = ca.reshape(blk("u_prev_plan"), 4, p - 1) if p > 1 else None
+    _, leader_path = predict(blk("q_leader_prev"), ca.reshape(blk("u_leader_plan"), 4, p))
+    d_bar = blk("d_bar")
+    w = blk("weights")
+    rho, mu, sigma, lam = w[0:4], w[4], w[5], w[6]
+
+    residuals = []
+    own_path, q = [], q_self
+    for h in range(p):
+        q = move(q, U[:, h])
+        own_path.append(q)
+        ql = leader_path[h]
+        c, s = ca.cos(q[3]), ca.sin(q[3])
+        dx, dy = ql[0] - q[0], ql[1] - q[1]
+        d = ca.vertcat(c * dx + s * dy, -s * dx + c * dy, ql[2] - q[2], ql[3] - q[3])
+        e = d - d_bar
+        residuals += [
+            ca.sqrt(rho[0]) * e[0],
+            ca.sqrt(rho[1]) * e[1],
+            ca.sqrt(rho[2]) * e[2],
+            ca.sqrt(rho[3]) * ca.sin(e[3] / 2),
+        ]
+        residuals.append(ca.sqrt(mu) * U[:, h])
+        du = U[:, h] - (u_applied if h == 0 else U[:, h - 1])
+        residuals.append(ca.sqrt(sigma) * du)
+        if h < p - 1:
+            residuals.append(ca.sqrt(lam) * (U[:, h] - u_prev_plan[:, h]))
+    if shape.n_slack:
+        residuals.append(np.sqrt(SOFT_WEIGHT_QUAD) * S)
+    r = ca.vertcat(*residuals)
+    f = ca.sumsqr(r) + (SOFT_WEIGHT_LIN * ca.sum1(S) if shape.n_slack else 0)
+
+    g = []
+    for h in range(1, p):
+        g.append(U[:, h] - U[:, h - 1])  # the first stage's rate bound is in its box
+    q_others = ca.reshape(blk("q_others_prev"), 4, m) if m else None
+    u_others = ca.reshape(blk("u_others_plan"), 4 * p, m) if m else None
+    radius = blk("radius")
+    for l_ in range(m):
+        plan = ca.reshape(u_others[:, l_], 4, p)
+        q_now, path = predict(q_others[:, l_], plan)
+        if shape.collision is CollisionForm.ONE_STEP:
+            centre = move(q_now, plan[:, 0])  # l's last applied input held for one more step
+            g.append(_dist_xy(own_path[0], centre) - radius[l_])
+        else:
+            for h in range(p):
+                dist = _dist_xy(own_path[h], path[h]) - radius[l_]
+                g.append(dist + S[l_ * p + h] if shape.n_slack else dist)
+    g = ca.vertcat(*g) if g else ca.SX(0, 1)
+
+    lam_f = ca.SX.sym("lam_f")
+    lam_g = ca.SX.sym("lam_g", g.shape[0])
+    jr = ca.jacobian(r, x)
+    hess = ca.Function(
+        "nlp_hess_l",
+        [x, par, lam_f, lam_g],
+        [2 * lam_f * (jr.T @ jr)],
+        ["x", "p", "lam_f", "lam_g"],
+        ["hess_gamma_x_x"],
+    )
+    return {"x": x, "p": par, "f": f, "g": g}, hess
+
+
+def _dist_xy(a, b):
+    import casadi as ca
+
+    return ca.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + 1e-9)

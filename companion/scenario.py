@@ -1,0 +1,216 @@
+"""Scenario files: validated once at load into typed, frozen values.
+
+An unknown key, a value out of range or a formation that cannot be flown refuses the whole
+file with a message naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import math
+from itertools import combinations
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .formation import Formation, FormationError, Offset, Slot
+from .nmpc import ControllerConfig, Limits, Weights
+from .nmpc_problem import CollisionForm
+
+PosFloat = Annotated[float, Field(gt=0)]
+NonNeg = Annotated[float, Field(ge=0)]
+
+
+class ScenarioError(ValueError):
+    """A scenario file that is refused; the message names the file and the field."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class WeightsModel(_Strict):
+    rho: tuple[NonNeg, NonNeg, NonNeg, NonNeg] = (10.0, 10.0, 10.0, 200.0)
+    mu: PosFloat = 0.5
+    sigma: NonNeg = 1.0
+    lambda_: NonNeg = Field(0.4, alias="lambda")
+
+
+class Axes(_Strict):
+    """One positive value per input: body forward, body left, up (m/s or m/s^2), yaw (rad/s or rad/s^2)."""
+
+    vx: PosFloat
+    vy: PosFloat
+    vz: PosFloat
+    yaw_rate: PosFloat
+
+    def as_tuple(self) -> tuple[float, float, float, float]:
+        return (self.vx, self.vy, self.vz, self.yaw_rate)
+
+
+class LimitsModel(_Strict):
+    velocity: Axes = Axes(vx=2.5, vy=2.5, vz=2.5, yaw_rate=0.075)
+    acceleration: Axes = Axes(vx=0.25, vy=0.25, vz=0.25, yaw_rate=0.005)
+
+
+class CollisionModel(_Strict):
+    form: CollisionForm = CollisionForm.SOFT
+    safe_distance_m: PosFloat = 0.75
+
+
+class YawRateProfile(_Strict):
+    amplitude_rps: NonNeg = 0.0
+    period_s: PosFloat = 150.0
+    phase_deg: float = 0.0
+
+
+class Pose(_Strict):
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    heading_deg: float = 0.0
+
+    def q(self) -> np.ndarray:
+        return np.array([self.x, self.y, self.z, math.radians(self.heading_deg)])
+
+
+class ReferenceModel(_Strict):
+    """The virtual leader V0: constant forward speed and climb, a sinusoidal yaw rate."""
+
+    start: Pose = Pose()
+    speed_mps: NonNeg = 0.5
+    climb_mps: float = 0.0
+    yaw_rate: YawRateProfile = YawRateProfile()
+
+
+class SlotModel(_Strict):
+    id: Annotated[int, Field(ge=1, le=250)]
+    leader: Annotated[int, Field(ge=0, le=250)]
+    forward: float = 0.0
+    right: float = 0.0
+    up: float = 0.0
+    heading_deg: float = 0.0
+
+
+class FormationModel(_Strict):
+    vehicles: list[SlotModel] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _unique(self):
+        ids = [v.id for v in self.vehicles]
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise ValueError(f"vehicle ids {dup} appear more than once")
+        return self
+
+    def build(self) -> Formation:
+        return Formation(
+            {
+                v.id: Slot(v.leader, Offset(v.forward, v.right, v.up, math.radians(v.heading_deg)))
+                for v in self.vehicles
+            }
+        )
+
+
+class StartModel(Pose):
+    id: Annotated[int, Field(ge=1, le=250)]
+
+
+class ScenarioModel(_Strict):
+    name: str
+    description: str = ""
+    ts_s: PosFloat
+    steps: Annotated[int, Field(ge=1)]
+    horizon: Annotated[int, Field(ge=1, le=100)]
+    weights: WeightsModel = WeightsModel()
+    limits: LimitsModel = LimitsModel()
+    collision: CollisionModel = CollisionModel()
+    reference: ReferenceModel = ReferenceModel()
+    formation: FormationModel
+    start: list[StartModel]
+
+
+class Scenario:
+    """A loaded scenario: the typed model plus the objects the control law takes."""
+
+    def __init__(self, model: ScenarioModel, source: str = "<scenario>"):
+        self.model = model
+        self.source = source
+        try:
+            self.formation = model.formation.build()
+        except FormationError as exc:
+            raise ScenarioError(f"{source}: formation.vehicles: {exc}") from exc
+        w = model.weights
+        self.controller = ControllerConfig(
+            ts=model.ts_s,
+            horizon=model.horizon,
+            weights=Weights(tuple(w.rho), w.mu, w.sigma, w.lambda_),
+            limits=Limits(model.limits.velocity.as_tuple(), model.limits.acceleration.as_tuple()),
+            safe_distance=model.collision.safe_distance_m,
+            collision=model.collision.form,
+        )
+        radius = self.controller.base_radius()
+        try:
+            self.formation.check_spacing(radius)
+        except FormationError as exc:
+            raise ScenarioError(f"{source}: formation.vehicles: {exc} (safe distance plus margin)") from exc
+        ids = {s.id for s in model.start}
+        if ids != set(self.formation.vehicles) or len(ids) != len(model.start):
+            raise ScenarioError(
+                f"{source}: start: needs each formation vehicle once, "
+                f"has {sorted(s.id for s in model.start)} for {self.formation.vehicles}"
+            )
+        for a, b in combinations(model.start, 2):
+            dist = float(np.linalg.norm(a.q()[:3] - b.q()[:3]))
+            if dist < model.collision.safe_distance_m:
+                raise ScenarioError(
+                    f"{source}: start: vehicles {a.id} and {b.id} start {dist:.2f} m apart, "
+                    f"less than the safe distance {model.collision.safe_distance_m} m"
+                )
+
+    @property
+    def vehicles(self) -> list[int]:
+        return self.formation.vehicles
+
+    def start_q(self) -> dict[int, np.ndarray]:
+        return {s.id: s.q() for s in self.model.start}
+
+    def reference_input(self, k: int) -> np.ndarray:
+        """V0's normalised input over [k Ts, (k+1) Ts)."""
+        r, ts = self.model.reference, self.model.ts_s
+        yr = r.yaw_rate
+        t = k * ts
+        wr = yr.amplitude_rps * math.sin(2 * math.pi * t / yr.period_s + math.radians(yr.phase_deg))
+        return ts * np.array([r.speed_mps, 0.0, r.climb_mps, wr])
+
+
+def _format_validation(err: ValidationError, source: str) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"]
+        lines.append(f"{source}: {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def parse_scenario(data: object, source: str = "<scenario>") -> Scenario:
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{source}: expected a mapping at the top level")
+    try:
+        model = ScenarioModel.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_format_validation(exc, source)) from None
+    return Scenario(model, source)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise ScenarioError(f"{path}: not valid YAML: {exc}") from None
+    return parse_scenario(data, str(path))

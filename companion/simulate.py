@@ -1,0 +1,129 @@
+"""The offline simulation: every agent in one process on the kinematic model.
+
+Agents see each other only through what a peer packet carries (configuration and plan,
+one step late); no agent reads another's controller.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .formation import VIRTUAL_LEADER
+from .geometry import formation_vector, rollout, step
+from .nmpc import AgentController, Broadcast, Neighbour, NmpcResult
+from .scenario import Scenario
+
+
+@dataclass
+class Trace:
+    """Everything a run produced, indexed [step, vehicle]."""
+
+    vehicles: list[int]
+    leaders: list[int]
+    ts: float
+    q: np.ndarray  # (K+1, N, 4) configurations
+    q_ref: np.ndarray  # (K+1, 4) virtual leader
+    u: np.ndarray  # (K, N, 4) applied normalised inputs
+    d: np.ndarray  # (K+1, N, 4) formation vectors against each vehicle's leader
+    d_bar: np.ndarray  # (N, 4)
+    solve_s: np.ndarray  # (K, N)
+    iterations: np.ndarray  # (K, N)
+    status: np.ndarray  # (K, N) object: "ok" or the fallback kind
+    u_max: np.ndarray
+    du_max: np.ndarray
+    safe_distance: float
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return self.u.shape[0]
+
+
+def reference_broadcast(scenario: Scenario, q_ref_prev: np.ndarray, k: int) -> Broadcast:
+    """V0's packet as if it had been sent at k-1: its configuration then and its plan."""
+    p = scenario.model.horizon
+    plan = np.array([scenario.reference_input(k - 1 + h) for h in range(p)])
+    return Broadcast(q_ref_prev, plan)
+
+
+def simulate(
+    scenario: Scenario,
+    *,
+    cache_dir: Path | None = None,
+    progress: Callable[[int], None] | None = None,
+    collision: bool = True,
+    force_failure: Callable[[int, int], str | None] | None = None,
+) -> Trace:
+    cfg = scenario.controller
+    form = scenario.formation
+    ids = scenario.vehicles
+    n, K, p = len(ids), scenario.model.steps, cfg.horizon
+    index = {v: i for i, v in enumerate(ids)}
+    n_others = n - 1 if collision else 0
+    agents = {v: AgentController(cfg, n_others, form.d_bar(v), cache_dir=cache_dir) for v in ids}
+    radius = cfg.base_radius()
+
+    q = np.zeros((K + 1, n, 4))
+    q_ref = np.zeros((K + 1, 4))
+    u = np.zeros((K, n, 4))
+    solve_s = np.zeros((K, n))
+    iters = np.zeros((K, n), dtype=int)
+    status = np.empty((K, n), dtype=object)
+    start = scenario.start_q()
+    for v in ids:
+        q[0, index[v]] = start[v]
+    q_ref[0] = scenario.model.reference.start.q()
+    q_ref_prev = q_ref[0] - (rollout(q_ref[0], [scenario.reference_input(-1)])[0] - q_ref[0])
+    # Before the first step every vehicle "sent" a hover: at rest where it stands.
+    outbox = {v: Broadcast(q[0, index[v]].copy(), np.zeros((p, 4))) for v in ids}
+    applied = {v: np.zeros(4) for v in ids}
+
+    for k in range(K):
+        inbox = outbox
+        ref_bc = reference_broadcast(scenario, q_ref_prev if k == 0 else q_ref[k - 1], k)
+        outbox = {}
+        for v in ids:
+            i = index[v]
+            lead = form.leader_of(v)
+            leader_bc = ref_bc if lead == VIRTUAL_LEADER else inbox[lead]
+            others = [Neighbour(inbox[o], radius) for o in ids if o != v] if collision else []
+            res: NmpcResult = agents[v].solve(
+                q[k, i], applied[v], leader_bc, others, force_failure=force_failure(k, v) if force_failure else None
+            )
+            u[k, i] = res.u0
+            applied[v] = res.u0
+            solve_s[k, i] = res.solve_time_s
+            iters[k, i] = res.iterations
+            status[k, i] = "ok" if res.success else res.fallback.value
+            q[k + 1, i] = step(q[k, i], res.u0)
+            outbox[v] = Broadcast(q[k, i].copy(), res.inputs.copy())
+        q_ref[k + 1] = step(q_ref[k], scenario.reference_input(k))
+        if progress:
+            progress(k)
+
+    leaders = [form.leader_of(v) for v in ids]
+    d = np.zeros((K + 1, n, 4))
+    for k in range(K + 1):
+        for i, v in enumerate(ids):
+            ql = q_ref[k] if leaders[i] == VIRTUAL_LEADER else q[k, index[leaders[i]]]
+            d[k, i] = formation_vector(ql, q[k, i])
+    return Trace(
+        vehicles=ids,
+        leaders=leaders,
+        ts=cfg.ts,
+        q=q,
+        q_ref=q_ref,
+        u=u,
+        d=d,
+        d_bar=np.array([form.d_bar(v) for v in ids]),
+        solve_s=solve_s,
+        iterations=iters,
+        status=status,
+        u_max=cfg.limits.u_max(cfg.ts),
+        du_max=cfg.limits.du_max(cfg.ts),
+        safe_distance=cfg.safe_distance,
+    )

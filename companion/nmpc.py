@@ -92,6 +92,7 @@ class NmpcResult:
     reason: str = ""
     max_violation: float = 0.0
     margin_used_m: float = 0.0  # soft form: how much of the safety margin the plan gives up
+    converged: bool = True  # False: the SQP stopped at its iteration limit on a feasible plan
 
     @property
     def u0(self) -> np.ndarray:
@@ -99,6 +100,9 @@ class NmpcResult:
 
 
 def _match_horizon(plan: np.ndarray, p: int) -> np.ndarray:
+    """A peer's plan on this agent's horizon: cut, or held at its last input."""
+    if len(plan) == p:
+        return plan
     plan = np.asarray(plan, dtype=float).reshape(-1, 4)
     if len(plan) >= p:
         return plan[:p]
@@ -124,7 +128,11 @@ class _Memory:
 
 
 class AgentController:
-    """One agent's solver for a fixed shape; `solve` once per step."""
+    """One agent's solver for a fixed shape; `solve` once per step.
+
+    The hot path writes straight into the compiled solver's parameter buffer through views
+    made once here: at this problem size numpy's per-call overhead is as large as the solve.
+    """
 
     def __init__(
         self,
@@ -137,18 +145,41 @@ class AgentController:
         solver: CompiledSolver | None = None,
     ):
         self.config = config
-        self.shape = ProblemShape(config.horizon, n_others, config.collision)
-        self.solver = solver or load_solver(self.shape, cache_dir)
-        self.layout = ParamLayout(self.shape).slices()
-        self.d_bar = np.asarray(d_bar, dtype=float)
+        self.shape = shape = ProblemShape(config.horizon, n_others, config.collision)
+        self.solver = sol = solver or load_solver(shape, cache_dir)
+        p, m, n_u = shape.horizon, shape.n_others, shape.n_u
+        lay = ParamLayout(shape).slices()
+        buf = sol.p
+        self._v_q_self = buf[lay["q_self"]]
+        self._v_u_applied = buf[lay["u_applied"]]
+        self._v_prev_plan = buf[lay["u_prev_plan"]].reshape(p - 1, 4)
+        self._v_q_leader = buf[lay["q_leader_prev"]]
+        self._v_leader_plan = buf[lay["u_leader_plan"]].reshape(p, 4)
+        self._v_d_bar = buf[lay["d_bar"]]
+        self._v_q_others = buf[lay["q_others_prev"]].reshape(m, 4)
+        self._v_others_plan = buf[lay["u_others_plan"]].reshape(m, p, 4)
+        self._v_radius = buf[lay["radius"]]
+        buf[lay["weights"]] = config.weights.as_array()
         self._timer = timer
         self._mem = _Memory()
         self._u_max = config.limits.u_max(config.ts)
         self._du_max = config.limits.du_max(config.ts)
-        self._weights = config.weights.as_array()
+        nb = shape.n_blocks
+        self._starts = np.asarray(shape.block_starts)
+        self._block_of = np.repeat(np.arange(nb), shape.blocks)
+        self._lb_du = np.tile(-self._du_max, nb)
+        self._ub_du = np.tile(self._du_max, nb)
+        # Constant bounds: magnitude rows, collision rows, and the soft form's slacks (any
+        # intrusion is allowed at a price, so the soft problem is always feasible).
+        sol.lbg[: shape.n_mag] = -np.tile(self._u_max, nb - 1)
+        sol.ubg[: shape.n_mag] = np.tile(self._u_max, nb - 1)
+        sol.lbg[shape.n_mag :], sol.ubg[shape.n_mag :] = 0.0, np.inf
+        sol.lbx[n_u:], sol.ubx[n_u:] = 0.0, np.inf
+        self.set_d_bar(d_bar)
 
     def set_d_bar(self, d_bar: Sequence[float]) -> None:
         self.d_bar = np.asarray(d_bar, dtype=float)
+        self._v_d_bar[:] = self.d_bar
 
     def reset(self) -> None:
         """Forget the previous plan (rejoining from the current state)."""
@@ -162,52 +193,6 @@ class AgentController:
     def du_max(self) -> np.ndarray:
         return self._du_max
 
-    def _fill(self, q_self, u_applied, leader: Broadcast, others: Sequence[Neighbour]) -> np.ndarray:
-        p, m = self.shape.horizon, self.shape.n_others
-        if len(others) > m:
-            raise ValueError(f"{len(others)} neighbours given, the solver has {m} slots")
-        s, buf = self.layout, self.solver.p
-        buf[s["q_self"]] = q_self
-        buf[s["u_applied"]] = u_applied
-        prev = self._mem.plan if self._mem.plan is not None else np.repeat(u_applied[None], p, axis=0)
-        buf[s["u_prev_plan"]] = prev[1:].ravel()  # u_{k..k+p-2|k-1}
-        buf[s["q_leader_prev"]] = leader.q
-        buf[s["u_leader_plan"]] = _match_horizon(leader.plan, p).ravel()
-        buf[s["d_bar"]] = self.d_bar
-        buf[s["weights"]] = self._weights
-        qo = np.zeros((m, 4))
-        qo[:, 0] = FAR_AWAY
-        uo = np.zeros((m, p, 4))
-        radius = np.zeros(m)
-        for i, nb in enumerate(others):
-            qo[i] = nb.broadcast.q
-            uo[i] = _match_horizon(nb.broadcast.plan, p)
-            radius[i] = nb.radius
-        buf[s["q_others_prev"]] = qo.ravel()
-        buf[s["u_others_plan"]] = uo.ravel()
-        buf[s["radius"]] = radius
-        return prev
-
-    def _box(self, u_applied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Input boxes; the first stage's also holds its rate bound against the input actually
-        applied, so that bound never sits as a separate row beside the box."""
-        p = self.shape.horizon
-        lb = np.tile(-self._u_max, p)
-        ub = np.tile(self._u_max, p)
-        lo0 = np.maximum(-self._u_max, u_applied - self._du_max)
-        hi0 = np.minimum(self._u_max, u_applied + self._du_max)
-        lb[:4], ub[:4] = lo0, np.maximum(hi0, lo0)
-        return lb, ub
-
-    def _to_x(self, plan: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
-        x = np.zeros(self.shape.n_x)
-        x[: self.shape.n_u] = plan.ravel()
-        return x
-
-    @staticmethod
-    def _to_plan(x: np.ndarray, u_applied: np.ndarray, p: int) -> np.ndarray:
-        return x[: 4 * p].reshape(p, 4).copy()
-
     def solve(
         self,
         q_self: Sequence[float],
@@ -218,59 +203,94 @@ class AgentController:
         deadline_s: float | None = None,
         force_failure: str | None = None,
     ) -> NmpcResult:
+        """Solve for the next plan from what the leader and the others broadcast at k-1."""
+        m, p = self.shape.n_others, self.shape.horizon
+        if len(others) > m:
+            raise ValueError(f"{len(others)} neighbours given, the solver has {m} slots")
         t0 = self._timer()
+        qo, uo, radius = self._v_q_others, self._v_others_plan, self._v_radius
+        for i, nb in enumerate(others):
+            qo[i] = nb.broadcast.q
+            uo[i] = _match_horizon(nb.broadcast.plan, p)
+            radius[i] = nb.radius
+        n = len(others)
+        if n < m:  # empty slots: parked far away with no radius
+            qo[n:] = (FAR_AWAY, 0.0, 0.0, 0.0)
+            uo[n:] = 0.0
+            radius[n:] = 0.0
+        self._v_q_leader[:] = leader.q
+        self._v_leader_plan[:] = _match_horizon(leader.plan, p)
+        return self._solve_filled(q_self, u_applied, t0, deadline_s, force_failure)
+
+    def _solve_filled(self, q_self, u_applied, t0, deadline_s, force_failure) -> NmpcResult:
         shape, sol = self.shape, self.solver
         p, n_u = shape.horizon, shape.n_u
-        q_self = np.asarray(q_self, dtype=float)
         u_applied = np.asarray(u_applied, dtype=float)
-        prev = self._fill(q_self, u_applied, leader, others)
-        lb, ub = self._box(u_applied)
-        sol.lbx[:n_u], sol.ubx[:n_u] = lb, ub
-        # Soft form: any intrusion is allowed at a price, so the problem is always feasible.
-        sol.lbx[n_u:], sol.ubx[n_u:] = 0.0, np.inf
-        sol.lbg[: shape.n_rate] = -np.tile(self._du_max, p - 1)
-        sol.ubg[: shape.n_rate] = np.tile(self._du_max, p - 1)
-        sol.lbg[shape.n_rate :], sol.ubg[shape.n_rate :] = 0.0, np.inf
-        shifted = np.vstack([prev[1:], prev[-1:]])
-        sol.x0[:] = np.clip(self._to_x(shifted, u_applied), sol.lbx, sol.ubx)
-        sol.lam_x0[:] = self._mem.lam_x if self._mem.lam_x is not None else 0.0
-        sol.lam_g0[:] = self._mem.lam_g if self._mem.lam_g is not None else 0.0
+        self._v_q_self[:] = q_self
+        self._v_u_applied[:] = u_applied
+        prev = self._mem.plan if self._mem.plan is not None else np.tile(u_applied, (p, 1))
+        self._v_prev_plan[:] = prev[1:]  # u_{k..k+p-2|k-1}, for the lambda term
+        # Increment boxes are the rate bounds; the first stage's also holds the magnitude
+        # bound, both against the input actually applied.
+        lb, ub = sol.lbx, sol.ubx
+        lb[:n_u], ub[:n_u] = self._lb_du, self._ub_du
+        lo0 = np.maximum(-self._du_max, -self._u_max - u_applied)
+        lb[:4] = lo0
+        ub[:4] = np.maximum(np.minimum(self._du_max, self._u_max - u_applied), lo0)
+        x0 = sol.x0
+        shifted = prev[np.minimum(self._starts + 1, p - 1)]  # the shifted plan at block starts
+        x0[:n_u] = np.diff(shifted, axis=0, prepend=u_applied[None]).ravel()
+        x0[n_u:] = 0.0
+        np.clip(x0, lb, ub, out=x0)
+        if self._mem.lam_x is None:
+            sol.lam_x0[:] = 0.0
+            sol.lam_g0[:] = 0.0
 
         raw = sol.solve()
         elapsed = self._timer() - t0
-        plan = self._to_plan(raw.x, u_applied, p)
-        viol = self._violation(raw.x, raw.g)
+        viol = max(float(np.max(np.maximum(lb - raw.x, raw.x - ub))), float(np.max(np.maximum(sol.lbg - raw.g, raw.g - sol.ubg), initial=0.0)))
         reason = ""
         if force_failure:
             reason = force_failure
-        elif raw.status != 0 or not np.all(np.isfinite(raw.x)):
+        elif raw.status != 0 or not np.isfinite(viol):
             reason = f"solver status {raw.status}"
         elif viol > FEAS_TOL:
             reason = f"infeasible (violation {viol:.2e})"
-        elif raw.iterations >= MAX_SQP_ITER:
-            reason = "iteration limit"
         elif deadline_s is not None and elapsed > deadline_s:
             reason = f"deadline ({elapsed * 1e3:.2f} ms > {deadline_s * 1e3:.2f} ms)"
         if not reason:
-            self._mem.lam_x, self._mem.lam_g = raw.lam_x, raw.lam_g
+            plan = self._expand(raw.x, u_applied)
+            sol.lam_x0[:] = raw.lam_x  # warm duals for the next solve
+            sol.lam_g0[:] = raw.lam_g
+            self._mem.lam_x = raw.lam_x
             self._mem.plan = plan
             used = float(np.max(raw.x[n_u:], initial=0.0))
-            return NmpcResult(plan, True, raw.f, raw.iterations, elapsed, max_violation=viol, margin_used_m=used)
+            return NmpcResult(
+                plan,
+                True,
+                raw.f,
+                raw.iterations,
+                elapsed,
+                max_violation=viol,
+                margin_used_m=used,
+                converged=raw.iterations < MAX_SQP_ITER,
+            )
         fb_plan, kind = self._fallback(prev, u_applied)
         self._mem = _Memory(plan=fb_plan)
         return NmpcResult(
             fb_plan, False, raw.f, raw.iterations, self._timer() - t0, kind, reason, max_violation=viol
         )
 
-    def _violation(self, x: np.ndarray, g: np.ndarray) -> float:
-        s, sol = self.shape, self.solver
-        v = max(
-            float(np.max(sol.lbx - x, initial=0.0)),
-            float(np.max(x - sol.ubx, initial=0.0)),
-            float(np.max(sol.lbg - g, initial=0.0)),
-            float(np.max(g - sol.ubg, initial=0.0)),
-        )
-        return v if np.isfinite(v) else np.inf
+    def _expand(self, x: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
+        """Block increments -> the per-step plan u_{k..k+p-1|k}."""
+        per_block = u_applied + np.cumsum(x[: self.shape.n_u].reshape(-1, 4), axis=0)
+        return per_block[self._block_of]
+
+    def _to_x(self, plan: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
+        """A per-step plan -> block increments (its value at each block start)."""
+        x = np.zeros(self.shape.n_x)
+        x[: self.shape.n_u] = np.diff(plan[self._starts], axis=0, prepend=u_applied[None]).ravel()
+        return x
 
     def _fallback(self, prev: np.ndarray, u_applied: np.ndarray) -> tuple[np.ndarray, Fallback]:
         """The previous plan shifted one step (braking at its end) when it still fits every
@@ -281,7 +301,7 @@ class AgentController:
             cand = np.vstack([prev[1:], tail])
             if within_bounds(cand, u_applied, self._u_max, self._du_max):
                 g = self.solver.constraints(self._to_x(cand, u_applied))
-                if np.all(g[self.shape.n_rate :] >= -FEAS_TOL):
+                if np.all(g[self.shape.n_mag :] >= -FEAS_TOL):
                     return cand, Fallback.SHIFTED_PLAN
         return brake_plan(u_applied, self._du_max, self._u_max, p), Fallback.BRAKE
 

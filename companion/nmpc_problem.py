@@ -21,7 +21,7 @@ FAR_AWAY = 1.0e4  # where an empty collision slot is parked
 class CollisionForm(StrEnum):
     ONE_STEP = "one_step"  # the paper's (17): next position against l's extrapolated one
     HORIZON = "horizon"  # every stage against l's broadcast predicted path, hard
-    SOFT = "soft"  # every stage, each constraint with a penalised slack
+    SOFT = "soft"  # every stage, with a penalised slack per other vehicle
 
 
 @dataclass(frozen=True)
@@ -31,31 +31,42 @@ class ProblemShape:
     horizon: int
     n_others: int
     collision: CollisionForm
+    blocks: tuple[int, ...] = ()  # move blocking: steps per free input; () = default_blocks
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
         if self.n_others < 0:
             raise ValueError(f"n_others must be >= 0, got {self.n_others}")
+        if not self.blocks:
+            object.__setattr__(self, "blocks", default_blocks(self.horizon))
+        if sum(self.blocks) != self.horizon or min(self.blocks) < 1:
+            raise ValueError(f"blocks {self.blocks} must be positive and add up to the horizon {self.horizon}")
+
+    @property
+    def n_blocks(self) -> int:
+        return len(self.blocks)
+
+    @property
+    def block_starts(self) -> tuple[int, ...]:
+        return tuple(int(x) for x in np.cumsum((0,) + self.blocks[:-1]))
 
     @property
     def n_u(self) -> int:
-        return 4 * self.horizon
+        return 4 * self.n_blocks
 
     @property
     def n_slack(self) -> int:
-        # One slack per constraint keeps the constraint Jacobian full row rank (LICQ), which
-        # the active-set QP needs; a slack shared by several stages made it cycle.
-        return self.n_coll if self.collision is CollisionForm.SOFT else 0
+        return self.n_others if self.collision is CollisionForm.SOFT else 0
 
     @property
     def n_x(self) -> int:
         return self.n_u + self.n_slack
 
     @property
-    def n_rate(self) -> int:
-        """Rate rows u_h - u_{h-1} for h >= 1."""
-        return 4 * (self.horizon - 1)
+    def n_mag(self) -> int:
+        """Magnitude rows |u| for every block but the first."""
+        return 4 * (self.n_blocks - 1)
 
     @property
     def n_coll(self) -> int:
@@ -64,11 +75,29 @@ class ProblemShape:
 
     @property
     def n_g(self) -> int:
-        return self.n_rate + self.n_coll
+        return self.n_mag + self.n_coll
 
     @property
     def key(self) -> str:
-        return f"p{self.horizon}_m{self.n_others}_{self.collision.value}"
+        blocking = "" if self.n_blocks == self.horizon else "_b" + "-".join(map(str, self.blocks))
+        return f"p{self.horizon}_m{self.n_others}_{self.collision.value}{blocking}"
+
+
+def default_blocks(horizon: int) -> tuple[int, ...]:
+    """Every step free up to 10 steps; beyond, the first 5 steps free and then blocks of
+    growing length (2, 2, 2, 3, 3, 4, 4, 5, ...). The dense QP costs about n^3: a 30-step
+    horizon with every input free is 120 variables, with this blocking 52."""
+    if horizon <= 10:
+        return (1,) * horizon
+    out = [1] * 5
+    length, repeat = 2, 3
+    while sum(out) < horizon:
+        for _ in range(repeat):
+            out.append(min(length, horizon - sum(out)))
+            if sum(out) == horizon:
+                break
+        length, repeat = length + 1, 2
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -118,7 +147,11 @@ def build_nlp(shape: ProblemShape):
     sl = ParamLayout(shape).slices()
     x = ca.SX.sym("x", shape.n_x)
     par = ca.SX.sym("p", ParamLayout(shape).size)
-    U = ca.reshape(x[: shape.n_u], 4, p)
+    # Decision variables are the input increments at the start of each block (the input is
+    # held within a block): the rate bounds are then simple bounds, which the dual active-set
+    # QP handles without matrix rows; the magnitude rows are rarely active.
+    nb = shape.n_blocks
+    dB = ca.reshape(x[: shape.n_u], 4, nb)
     S = x[shape.n_u :]
 
     def blk(name):
@@ -139,6 +172,10 @@ def build_nlp(shape: ProblemShape):
 
     q_self = blk("q_self")
     u_applied = blk("u_applied")
+    UB = ca.horzcat(*[u_applied + ca.sum2(dB[:, : b + 1]) for b in range(nb)])
+    block_of = np.repeat(np.arange(nb), shape.blocks)
+    U = ca.horzcat(*[UB[:, block_of[h]] for h in range(p)])
+    starts = set(shape.block_starts)
     u_prev_plan = ca.reshape(blk("u_prev_plan"), 4, p - 1) if p > 1 else None
     _, leader_path = predict(blk("q_leader_prev"), ca.reshape(blk("u_leader_plan"), 4, p))
     d_bar = blk("d_bar")
@@ -162,8 +199,8 @@ def build_nlp(shape: ProblemShape):
             ca.sqrt(rho[3]) * ca.sin(e[3] / 2),
         ]
         residuals.append(ca.sqrt(mu) * U[:, h])
-        du = U[:, h] - (u_applied if h == 0 else U[:, h - 1])
-        residuals.append(ca.sqrt(sigma) * du)
+        if h in starts:
+            residuals.append(ca.sqrt(sigma) * dB[:, block_of[h]])
         if h < p - 1:
             residuals.append(ca.sqrt(lam) * (U[:, h] - u_prev_plan[:, h]))
     if shape.n_slack:
@@ -172,8 +209,8 @@ def build_nlp(shape: ProblemShape):
     f = ca.sumsqr(r) + (SOFT_WEIGHT_LIN * ca.sum1(S) if shape.n_slack else 0)
 
     g = []
-    for h in range(1, p):
-        g.append(U[:, h] - U[:, h - 1])  # the first stage's rate bound is in its box
+    for b in range(1, nb):
+        g.append(UB[:, b])  # magnitude past the first block; the first one's is in its box
     q_others = ca.reshape(blk("q_others_prev"), 4, m) if m else None
     u_others = ca.reshape(blk("u_others_plan"), 4 * p, m) if m else None
     radius = blk("radius")
@@ -186,7 +223,7 @@ def build_nlp(shape: ProblemShape):
         else:
             for h in range(p):
                 dist = _dist_xy(own_path[h], path[h]) - radius[l_]
-                g.append(dist + S[l_ * p + h] if shape.n_slack else dist)
+                g.append(dist + S[l_] if shape.n_slack else dist)
     g = ca.vertcat(*g) if g else ca.SX(0, 1)
 
     lam_f = ca.SX.sym("lam_f")

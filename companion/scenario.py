@@ -61,9 +61,12 @@ class CollisionModel(_Strict):
 
 
 class YawRateProfile(_Strict):
+    """wr(t) = amplitude * sin(2 pi t / period + phase) while t < duration, then 0."""
+
     amplitude_rps: NonNeg = 0.0
     period_s: PosFloat = 150.0
     phase_deg: float = 0.0
+    duration_s: PosFloat | None = None
 
 
 class Pose(_Strict):
@@ -183,6 +186,8 @@ class Scenario:
         yr = r.yaw_rate
         t = k * ts
         wr = yr.amplitude_rps * math.sin(2 * math.pi * t / yr.period_s + math.radians(yr.phase_deg))
+        if yr.duration_s is not None and t >= yr.duration_s:
+            wr = 0.0
         return ts * np.array([r.speed_mps, 0.0, r.climb_mps, wr])
 
 

@@ -23,10 +23,9 @@ import numpy as np
 
 from .nmpc_problem import ParamLayout, ProblemShape, build_nlp
 
-FORMULATION_VERSION = "10"  # bump when build_nlp changes what it generates
-MAX_SQP_ITER = 30
-QP_MAX_ITER = 100
-SQP_TOL = 1e-7
+FORMULATION_VERSION = "16"  # bump when build_nlp changes what it generates
+MAX_SQP_ITER = 20
+SQP_TOL = 1e-6
 FUNC = "ndmpc"
 
 
@@ -109,7 +108,7 @@ def build_library(shape: ProblemShape, cache_dir: Path | None = None) -> Path:
         out = Path(tmp) / "solver.so"
         casadi_dir = Path(ca.__file__).parent
         cmd = [
-            cc, "-O2", "-fPIC", "-shared", "-DCASADI_MAX_NUM_THREADS=64",
+            cc, "-O3", "-march=native", "-fPIC", "-shared", "-DCASADI_MAX_NUM_THREADS=64",
             f"-I{casadi_dir / 'include'}", "-o", str(out), str(src_path),
             str(casadi_dir / "libdaqpstat.a"), "-lm",
         ]
@@ -200,7 +199,7 @@ class CompiledSolver:
         status = self._fn(self._arg, self._res, self._iw, self._w, self._mem)
         iters = int(self._iters[self._mem]) if self._iters is not None else -1
         return RawSolution(
-            self._x.copy(), float(self._f[0]), self._g.copy(), self._lam_x.copy(), self._lam_g.copy(), iters, status
+            self._x.copy(), float(self._f[0]), self._g, self._lam_x.copy(), self._lam_g, iters, status
         )
 
 

@@ -10,8 +10,8 @@ limits:
 collision: {form: soft, safe_distance_m: 0.75}
 reference:
   start: {x: 0, y: 0, z: 3, heading_deg: 0}
-  speed_mps: 0.5
-  yaw_rate: {amplitude_rps: 0.03, period_s: 150}
+  speed_mps: 0.3
+  yaw_rate: {amplitude_rps: 0.03, period_s: 100, duration_s: 100}
 formation:
   vehicles:
     - {id: 1, leader: 0}

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
@@ -248,7 +248,10 @@ class AgentController:
 
         raw = sol.solve()
         elapsed = self._timer() - t0
-        viol = max(float(np.max(np.maximum(lb - raw.x, raw.x - ub))), float(np.max(np.maximum(sol.lbg - raw.g, raw.g - sol.ubg), initial=0.0)))
+        viol = max(
+            float(np.max(np.maximum(lb - raw.x, raw.x - ub))),
+            float(np.max(np.maximum(sol.lbg - raw.g, raw.g - sol.ubg), initial=0.0)),
+        )
         reason = ""
         if force_failure:
             reason = force_failure
@@ -277,9 +280,7 @@ class AgentController:
             )
         fb_plan, kind = self._fallback(prev, u_applied)
         self._mem = _Memory(plan=fb_plan)
-        return NmpcResult(
-            fb_plan, False, raw.f, raw.iterations, self._timer() - t0, kind, reason, max_violation=viol
-        )
+        return NmpcResult(fb_plan, False, raw.f, raw.iterations, self._timer() - t0, kind, reason, max_violation=viol)
 
     def _expand(self, x: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
         """Block increments -> the per-step plan u_{k..k+p-1|k}."""

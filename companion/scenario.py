@@ -110,10 +110,7 @@ class FormationModel(_Strict):
 
     def build(self) -> Formation:
         return Formation(
-            {
-                v.id: Slot(v.leader, Offset(v.forward, v.right, v.up, math.radians(v.heading_deg)))
-                for v in self.vehicles
-            }
+            {v.id: Slot(v.leader, Offset(v.forward, v.right, v.up, math.radians(v.heading_deg))) for v in self.vehicles}
         )
 
 

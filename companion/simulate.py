@@ -81,6 +81,7 @@ def simulate(
     # Before the first step every vehicle "sent" a hover: at rest where it stands.
     outbox = {v: Broadcast(q[0, index[v]].copy(), np.zeros((p, 4))) for v in ids}
     applied = {v: np.zeros(4) for v in ids}
+    unconverged = 0
 
     for k in range(K):
         inbox = outbox
@@ -99,6 +100,7 @@ def simulate(
             solve_s[k, i] = res.solve_time_s
             iters[k, i] = res.iterations
             status[k, i] = "ok" if res.success else res.fallback.value
+            unconverged += not res.converged
             q[k + 1, i] = step(q[k, i], res.u0)
             outbox[v] = Broadcast(q[k, i].copy(), res.inputs.copy())
         q_ref[k + 1] = step(q_ref[k], scenario.reference_input(k))
@@ -108,7 +110,7 @@ def simulate(
     leaders = [form.leader_of(v) for v in ids]
     d = np.zeros((K + 1, n, 4))
     for k in range(K + 1):
-        for i, v in enumerate(ids):
+        for i in range(n):
             ql = q_ref[k] if leaders[i] == VIRTUAL_LEADER else q[k, index[leaders[i]]]
             d[k, i] = formation_vector(ql, q[k, i])
     return Trace(
@@ -126,4 +128,5 @@ def simulate(
         u_max=cfg.limits.u_max(cfg.ts),
         du_max=cfg.limits.du_max(cfg.ts),
         safe_distance=cfg.safe_distance,
+        extra={"unconverged": unconverged, "collision_form": cfg.collision.value},
     )

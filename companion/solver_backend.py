@@ -72,7 +72,9 @@ _ITER_DECL = "long long ndmpc_iter_count[64];\n"
 
 
 def _patch_iteration_counter(src: str) -> str:
-    src, n = re.subn(r"(\n\s*)iter_count\+\+;", r"\1iter_count++; if (mem < 64) ndmpc_iter_count[mem] = iter_count;", src)
+    src, n = re.subn(
+        r"(\n\s*)iter_count\+\+;", r"\1iter_count++; if (mem < 64) ndmpc_iter_count[mem] = iter_count;", src
+    )
     if n != 1:
         return src
     src = re.sub(r"(casadi_int iter_count=0[^;]*;)", r"\1\n  if (mem < 64) ndmpc_iter_count[mem] = 0;", src, count=1)
@@ -108,9 +110,18 @@ def build_library(shape: ProblemShape, cache_dir: Path | None = None) -> Path:
         out = Path(tmp) / "solver.so"
         casadi_dir = Path(ca.__file__).parent
         cmd = [
-            cc, "-O3", "-march=native", "-fPIC", "-shared", "-DCASADI_MAX_NUM_THREADS=64",
-            f"-I{casadi_dir / 'include'}", "-o", str(out), str(src_path),
-            str(casadi_dir / "libdaqpstat.a"), "-lm",
+            cc,
+            "-O3",
+            "-march=native",
+            "-fPIC",
+            "-shared",
+            "-DCASADI_MAX_NUM_THREADS=64",
+            f"-I{casadi_dir / 'include'}",
+            "-o",
+            str(out),
+            str(src_path),
+            str(casadi_dir / "libdaqpstat.a"),
+            "-lm",
         ]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
@@ -198,9 +209,7 @@ class CompiledSolver:
         """Solve with whatever the input buffers hold now."""
         status = self._fn(self._arg, self._res, self._iw, self._w, self._mem)
         iters = int(self._iters[self._mem]) if self._iters is not None else -1
-        return RawSolution(
-            self._x.copy(), float(self._f[0]), self._g, self._lam_x.copy(), self._lam_g, iters, status
-        )
+        return RawSolution(self._x.copy(), float(self._f[0]), self._g, self._lam_x.copy(), self._lam_g, iters, status)
 
 
 def load_solver(shape: ProblemShape, cache_dir: Path | None = None) -> CompiledSolver:

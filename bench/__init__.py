@@ -1,0 +1,1 @@
+"""Benchmarks (not tests): run them as scripts, they print figures and assert nothing."""

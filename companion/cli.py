@@ -1,0 +1,63 @@
+"""`companion`: the per-drone service's command line."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+
+@click.group()
+def main() -> None:
+    """Decentralised ND-MPC formation flight: one companion per drone."""
+
+
+@main.command()
+@click.argument("scenario", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option(
+    "--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path), help="Report directory."
+)
+@click.option("--no-collision", is_flag=True, help="Drop the collision constraint (to see what it prevents).")
+@click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def simulate(scenario: Path, out_dir: Path, no_collision: bool, no_figures: bool, quiet: bool) -> None:
+    """Fly SCENARIO offline: every agent in one process on the kinematic model."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from .report import write_report
+    from .scenario import ScenarioError, load_scenario
+    from .simulate import simulate as run
+
+    console = Console(stderr=True)
+    try:
+        sc = load_scenario(scenario)
+    except ScenarioError as exc:
+        console.print(f"[red]scenario refused[/red]\n{exc}")
+        sys.exit(2)
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=quiet,
+    ) as bar:
+        task = bar.add_task(f"{sc.model.name}: building solvers", total=sc.model.steps)
+
+        def tick(k: int) -> None:
+            bar.update(task, completed=k + 1, description=sc.model.name)
+
+        trace = run(sc, progress=tick, collision=not no_collision)
+    metrics = write_report(trace, out_dir, figures=not no_figures, extra={"scenario": sc.model.name})
+    sm = metrics["solve_ms"]
+    console.print(
+        f"{metrics['vehicles']} vehicles, {metrics['steps']} steps of {metrics['ts_s']} s: "
+        f"final formation error {metrics['final_formation_error_m']:.4f} m, "
+        f"heading {metrics['final_heading_error_deg']:.3f} deg, "
+        f"min separation {metrics['min_separation_m']:.3f} m, "
+        f"bound violations {metrics['bound_violations']}, fallbacks {metrics['fallbacks']}, "
+        f"solve median {sm['median']:.3f} ms p99 {sm['p99']:.3f} ms"
+    )
+    console.print(f"report in {out_dir}/ (metrics.json, trajectories.csv, figures)")

@@ -12,6 +12,7 @@ import ctypes
 import hashlib
 import json
 import os
+import platform
 import re
 import shutil
 import subprocess
@@ -59,11 +60,22 @@ def sqp_options() -> dict:
     }
 
 
+def _cpu_signature() -> str:
+    """The libraries are built with -march=native: a cache copied to another CPU must miss."""
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            flags = next((line for line in fh if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        pass
+    return f"{platform.machine()}:{hashlib.sha256(flags.encode()).hexdigest()[:8]}"
+
+
 def _cache_key(shape: ProblemShape) -> str:
     import importlib.metadata
 
     version = importlib.metadata.version("casadi")
-    blob = json.dumps([shape.key, FORMULATION_VERSION, version, sqp_options()], sort_keys=True)
+    blob = json.dumps([shape.key, FORMULATION_VERSION, version, sqp_options(), _cpu_signature()], sort_keys=True)
     return f"{shape.key}_{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
 
 

@@ -1,11 +1,35 @@
-# The paper's Section 4 scenario as ../shared/NDMPC.md reads it.
+# The paper's Section 4 scenario (Freddi, Longhi, Monteriù 2012) as ../shared/NDMPC.md reads
+# it: N = 5, a V with 2 m spacing, the chain leader tree of Fig. 4, K = 150, Ts = 1 s, p = 3,
+# the paper's weights and bounds, safe distance 0.75 m.
+#
+# Where this file reads differently from NDMPC.md, and why:
+# - V0 flies at 0.3 m/s (NDMPC.md's example says 0.5). The mu |u|^2 term makes every
+#   follower lag its leader by a steady offset proportional to mu * speed, and the chain's
+#   heading coupling passes it on: at 0.5 m/s the last link (V5 from V4, 8 m lateral lever)
+#   ends 6.6 cm off with 1.05 deg of heading, at 0.3 m/s 3.8 cm and 0.66 deg. The paper
+#   does not give its speed; "a few cm" is what its Fig. 4 shows.
+# - The curvilinear reference is an S-curve: a sinusoidal yaw rate (0.03 rad/s peak, well
+#   inside the 0.075 rad/s and 0.005 rad/s^2 limits) for 100 s, then straight, so the last
+#   samples show converged displacements rather than the lag of a turn in progress.
+# - Collision avoidance uses the `soft` form (every stage of the horizon against each other
+#   vehicle's broadcast plan, radius d + sqrt(2) * a_max * Ts^2 = 1.10 m, a heavily
+#   penalised slack per vehicle). The paper's one-step form is infeasible at some instants
+#   of this crossing start (speed changes only 0.25 m/s per step); the soft form never is.
+# - Start: a line abreast 2 m behind V0 with the wings swapped (V2/V4 on the right, V3/V5
+#   on the left, where the other wing belongs) at mixed heights 0 or 3 m, so vehicles must
+#   climb and cross; V0 flies at 3 m.
+# - The V: V1 on V0; V2 and V3 2 m behind and 2 m out on either side of V1, V4 and V5 4 m
+#   behind and 4 m out. In the chain each offset is given against the previous vehicle.
 name: paper_v5
+description: Section 4 of the paper, Ts = 1 s, p = 3
 ts_s: 1.0
 steps: 150
 horizon: 3
 weights: {rho: [10, 10, 10, 200], mu: 0.5, sigma: 1.0, lambda: 0.4}
 limits:
+  # bounds (9): |vx|, |vy| <= 2.5 m/s, |vz| <= 2.5 m/s (cut in the text), |wr| <= 0.075 rad/s
   velocity: {vx: 2.5, vy: 2.5, vz: 2.5, yaw_rate: 0.075}
+  # rate bounds per second; at Ts = 1 s they are the paper's per-step numbers
   acceleration: {vx: 0.25, vy: 0.25, vz: 0.25, yaw_rate: 0.005}
 collision: {form: soft, safe_distance_m: 0.75}
 reference:

@@ -1,5 +1,19 @@
-# The paper's Section 4 scenario as ../shared/NDMPC.md reads it.
+# The same geometry, reference and start as paper_v5.yaml, flown by the controller a real
+# drone would run: Ts = 0.1 s (10 Hz) and p = 30 (the same 3 s look-ahead as p = 3 at 1 s).
+#
+# Bounds stated for this file, and why they differ from the paper's:
+# - The paper's rate bounds (0.25 m/s^2, 0.005 rad/s^2) and yaw-rate bound (0.075 rad/s)
+#   are per sample of its (unstated) Ts; read per second they need about 30 s to brake a
+#   turn, which a 10 Hz loop cannot converge with (NDMPC.md measured it). This file uses
+#   limits a 1.5 kg quadrotor flies comfortably: |v| <= 2.5 m/s on every axis,
+#   |wr| <= 0.5 rad/s, accelerations 1.0 m/s^2 and yaw acceleration 0.5 rad/s^2.
+# - With u = Ts * v the mu |u|^2 term weighs 100 times less than at Ts = 1 s, so the
+#   steady lag of paper_v5.yaml disappears here.
+# - The solver blocks moves past the 5th step (13 free inputs over the 30 steps) so that a
+#   solve stays within a few milliseconds; the predicted plan is still 30 steps long.
+# - Collision radius d + sqrt(2) * a_max * Ts^2 = 0.764 m.
 name: paper_v5_10hz
+description: paper_v5 geometry with the 10 Hz controller (Ts = 0.1 s, p = 30)
 ts_s: 0.1
 steps: 1500
 horizon: 30

@@ -1,0 +1,594 @@
+"""An ArduCopter-like autopilot for one vehicle: modes, arming, setpoints, failsafes.
+
+Pure flight logic: it is handed the simulated time and the navigation estimate, decoded
+MAVLink requests arrive through the `Autopilot` protocol of autopilot_api, and it writes
+its vehicle's row of FleetTargets for the vectorised controller. Numbers follow ArduCopter
+4.x (../shared/MAVLINK.md): mode numbers, MAV_RESULTs, texts, GUID_TIMEOUT, DISARM_DELAY.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .autopilot_api import Command, CommandOutcome, Home, PositionTargetLocal, Source, Status
+from .parameters import ParamTable
+from .types import ControlLimits, FleetTargets, Horizontal, MotorState, Vertical
+
+# ArduCopter custom modes
+STABILIZE, ACRO, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, CIRCLE, LAND = 0, 1, 2, 3, 4, 5, 6, 7, 9
+POSHOLD, BRAKE, SMART_RTL = 16, 17, 21
+MODE_NAMES = {
+    STABILIZE: "STABILIZE",
+    ACRO: "ACRO",
+    ALT_HOLD: "ALT_HOLD",
+    AUTO: "AUTO",
+    GUIDED: "GUIDED",
+    LOITER: "LOITER",
+    RTL: "RTL",
+    CIRCLE: "CIRCLE",
+    LAND: "LAND",
+    POSHOLD: "POSHOLD",
+    BRAKE: "BRAKE",
+    SMART_RTL: "SMART_RTL",
+}
+FLYABLE = {STABILIZE, ALT_HOLD, GUIDED, LOITER, RTL, LAND, BRAKE}
+NEEDS_POSITION = {GUIDED, LOITER, RTL, BRAKE}
+ARMABLE_MODES = {STABILIZE, ALT_HOLD, GUIDED, LOITER}
+
+# MAV_RESULT
+ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+# MAV_SEVERITY
+CRITICAL, ERROR, WARNING, NOTICE, INFO = 2, 3, 4, 5, 6
+# MAV_CMD
+CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF = 20, 21, 22
+CMD_CONDITION_YAW, CMD_DO_SET_MODE, CMD_DO_CHANGE_SPEED = 115, 176, 178
+CMD_ARM_DISARM, CMD_DO_SET_HOME = 400, 179
+FORCE_MAGIC = 21196
+# MAV_STATE / MAV_LANDED_STATE
+STANDBY, ACTIVE, STATE_CRITICAL = 3, 4, 5
+ON_GROUND, IN_AIR, TAKING_OFF, LANDING = 1, 2, 3, 4
+# SET_POSITION_TARGET_LOCAL_NED
+FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
+IGNORE_POS, IGNORE_VEL, IGNORE_ACC = 0b111, 0b111000, 0b111000000
+IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
+# base_mode flags
+CUSTOM_MODE_ENABLED, STABILIZE_ENABLED, GUIDED_ENABLED, MANUAL_INPUT, SAFETY_ARMED = 1, 16, 8, 64, 128
+# SYS_STATUS sensor bits
+GYRO, ACCEL, MAG, BARO, GPS, RC, AHRS, BATTERY, PREARM = 1, 2, 4, 8, 32, 0x10000, 0x200000, 0x2000000, 0x10000000
+
+PREARM_REPORT_S = 30.0  # ArduPilot repeats failing pre-arm checks to the GCS this often
+LAND_SLOW_BELOW_M = 10.0
+HOVER_CURRENT_A = 14.0
+LAND_DETECT_S = 1.0  # on the ground this long -> landed (ArduPilot's land detector)
+LIFTOFF_GRACE_S = 3.0
+IDLE_CURRENT_A = 1.0
+
+
+@dataclass
+class Nav:
+    """The navigation estimate one update sees (NED relative to the vehicle's EKF origin)."""
+
+    pos: np.ndarray
+    vel: np.ndarray
+    yaw: float
+    on_ground: bool
+    throttle: float  # mean motor command 0..1, for the battery model
+
+
+@dataclass
+class _Guided:
+    kind: str = "hold"  # hold | velocity | position | takeoff
+    pos: np.ndarray | None = None
+    vel: np.ndarray | None = None
+    yaw: float | None = None
+    yaw_rate: float = 0.0
+    last_update: float = 0.0
+
+
+class Copter:
+    """One vehicle's flight logic, satisfying autopilot_api.Autopilot."""
+
+    def __init__(self, sysid: int, params: ParamTable, home: Home, on_text: Callable[[int, str], None] | None = None):
+        self.sysid = sysid
+        self.params = params
+        self.home_start = home
+        self.home: Home | None = None
+        self.origin: Home | None = None
+        self.mode = STABILIZE
+        self.armed = False
+        self.landed = True
+        self._t = 0.0
+        self._nav = Nav(np.zeros(3), np.zeros(3), math.radians(home.heading_deg), True, 0.0)
+        self._texts: list[tuple[int, str]] = []
+        self._on_text = on_text
+        self._guided = _Guided()
+        self._hold_pos = np.zeros(3)
+        self._hold_yaw = self._nav.yaw
+        self._alt_hold_z = 0.0
+        self._landed_since: float | None = 0.0
+        self._last_prearm_report = -PREARM_REPORT_S + 1.0  # first report a second after boot
+        self._gcs_last: float | None = None
+        self._gcs_failsafe = False
+        self._batt_used_mah = 0.0
+        self._batt_state = 0  # 0 ok, 1 low, 2 critical
+        self._rtl_stage = ""
+        self._echo: PositionTargetLocal | None = None
+        self._ground_time = 0.0
+        self._rtl_climb_z = 0.0
+        self._last_status_mode = self.mode
+        self._text(INFO, "ArduCopter V4.7.0-sitl (python sitl_sim)")
+        self._text(INFO, "Frame: QUAD/X")
+
+    # ------------------------------------------------------------------ helpers
+    def _text(self, severity: int, text: str) -> None:
+        self._texts.append((severity, text))
+        if self._on_text:
+            self._on_text(severity, text)
+
+    def drain_texts(self) -> list[tuple[int, str]]:
+        out, self._texts = self._texts, []
+        return out
+
+    def _warmup(self) -> float:
+        return self.params["SIM_EKF_WARMUP"]
+
+    def gps_fix(self) -> int:
+        return 3 if self._t >= 0.5 * self._warmup() else (1 if self._t > 1.0 else 0)
+
+    def position_ok(self) -> bool:
+        return self._t >= self._warmup()
+
+    def limits(self) -> ControlLimits:
+        p = self.params
+        up = p["PILOT_SPEED_UP"] / 100.0
+        dn = (p["PILOT_SPEED_DN"] or p["PILOT_SPEED_UP"]) / 100.0
+        yaw_max = p["ATC_RATE_Y_MAX"] or 360.0
+        return ControlLimits(
+            max_speed_xy=p["WPNAV_SPEED"] / 100.0,
+            max_speed_up=max(up, p["WPNAV_SPEED_UP"] / 100.0),
+            max_speed_down=max(dn, p["WPNAV_SPEED_DN"] / 100.0),
+            max_accel_xy=p["WPNAV_ACCEL"] / 100.0,
+            max_accel_z=p["PILOT_ACCEL_Z"] / 100.0,
+            max_tilt=math.radians(p["ANGLE_MAX"] / 100.0),
+            max_yaw_rate=math.radians(yaw_max),
+        )
+
+    def _stopping_point(self) -> np.ndarray:
+        """Where the vehicle stops braking at the acceleration limit (ArduPilot's stopping point)."""
+        a = max(self.params["WPNAV_ACCEL"] / 100.0, 0.5)
+        v = self._nav.vel[:2]
+        return np.array([*(self._nav.pos[:2] + v * np.linalg.norm(v) / (2 * a)), self._nav.pos[2]])
+
+    def _battery_voltage(self) -> float:
+        full = self.params["SIM_BATT_VOLTAGE"]
+        cap = max(self.params["BATT_CAPACITY"], 1.0)
+        frac = min(self._batt_used_mah / cap, 1.0)
+        return full - (full - 9.6) * frac  # 3S pack, linear discharge to 3.2 V/cell
+
+    def _battery_current(self) -> float:
+        if not self.armed:
+            return 0.3
+        return IDLE_CURRENT_A + HOVER_CURRENT_A * (self._nav.throttle / 0.45) ** 1.5
+
+    # ------------------------------------------------------------------ modes
+    def _enter_mode(self, mode: int, reason: str = "") -> bool:
+        if mode not in MODE_NAMES:
+            self._text(WARNING, f"No such mode {mode}")
+            return False
+        name = MODE_NAMES[mode]
+        if mode not in FLYABLE:
+            self._text(WARNING, f"Mode change to {name} failed: not supported by this SITL")
+            return False
+        if mode in NEEDS_POSITION and not self.position_ok():
+            self._text(WARNING, f"Mode change to {name} failed: requires position")
+            return False
+        if mode == self.mode:
+            return True
+        self.mode = mode
+        nav = self._nav
+        self._hold_pos = self._stopping_point()
+        self._hold_yaw = nav.yaw
+        self._alt_hold_z = nav.pos[2]
+        if mode == GUIDED:
+            self._guided = _Guided(kind="hold", pos=self._hold_pos.copy(), yaw=nav.yaw, last_update=self._t)
+            self._echo = None
+        if mode == RTL:
+            self._rtl_stage = "climb"
+        if reason:
+            self._text(INFO, f"{reason}: {name}")
+        return True
+
+    # ------------------------------------------------------------------ protocol: inputs
+    def set_mode(self, t: float, base_mode: int, custom_mode: int) -> int:
+        self._t = max(self._t, t)
+        if not base_mode & CUSTOM_MODE_ENABLED:
+            return DENIED
+        return ACCEPTED if self._enter_mode(int(custom_mode)) else FAILED
+
+    def gcs_heartbeat(self, t: float, source: Source, mav_type: int) -> None:
+        if source.sysid == int(self.params["SYSID_MYGCS"]) and mav_type == 6:  # MAV_TYPE_GCS
+            self._gcs_last = t
+            if self._gcs_failsafe:
+                self._gcs_failsafe = False
+                self._text(CRITICAL, "GCS Failsafe Cleared")
+
+    def command(self, t: float, cmd: Command) -> CommandOutcome:
+        self._t = max(self._t, t)
+        before = len(self._texts)
+        result = self._command(cmd)
+        texts = tuple(self._texts[before:])
+        del self._texts[before:]  # sent ahead of the ACK by the endpoint, not twice
+        return CommandOutcome(result, texts)
+
+    def _command(self, cmd: Command) -> int:
+        p = cmd.params
+        c = cmd.command
+        if c == CMD_ARM_DISARM:
+            force = abs(p[1] - FORCE_MAGIC) < 0.5
+            return self._arm(force) if p[0] > 0.5 else self._disarm(force)
+        if c == CMD_DO_SET_MODE:
+            if not int(p[0]) & CUSTOM_MODE_ENABLED:
+                return DENIED
+            return ACCEPTED if self._enter_mode(int(p[1])) else FAILED
+        if c == CMD_NAV_TAKEOFF:
+            return self._takeoff(p[6])
+        if c == CMD_NAV_LAND:
+            return ACCEPTED if self._enter_mode(LAND) else FAILED
+        if c == CMD_NAV_RTL:
+            return ACCEPTED if self._enter_mode(RTL) else FAILED
+        if c == CMD_CONDITION_YAW:
+            if self.mode != GUIDED:
+                return FAILED
+            angle = math.radians(p[0])
+            direction = -1.0 if p[2] < 0 else 1.0
+            g = self._guided
+            g.yaw = self._nav.yaw + direction * angle if p[3] > 0.5 else angle
+            g.yaw_rate = 0.0
+            return ACCEPTED
+        if c == CMD_DO_CHANGE_SPEED:
+            if p[1] > 0 and not self.params.set("WPNAV_SPEED", p[1] * 100.0):
+                return FAILED
+            return ACCEPTED
+        return UNSUPPORTED
+
+    def _prearm_failure(self) -> str | None:
+        if self.params["ARMING_CHECK"] == 0:
+            return None
+        if self.gps_fix() < 3:
+            return "GPS 1: Bad fix"
+        if self.mode in NEEDS_POSITION and not self.position_ok():
+            return "Need Position Estimate"
+        if self._batt_state:
+            return "Battery 1 below minimum arming voltage"
+        return None
+
+    def _arm(self, force: bool) -> int:
+        if self.armed:
+            return ACCEPTED
+        if self.mode not in ARMABLE_MODES:
+            self._text(CRITICAL, f"Arm: Mode not armable ({MODE_NAMES.get(self.mode, self.mode)})")
+            return FAILED
+        if not force:
+            why = self._prearm_failure()
+            if why is None and self.mode in NEEDS_POSITION and not self.position_ok():
+                why = "Need Position Estimate"
+            if why:
+                self._text(CRITICAL, f"Arm: {why}")
+                return FAILED
+        self.armed = True
+        self._landed_since = self._t
+        if self.position_ok():
+            self.home = self._current_location()  # ArduPilot resets home where it arms
+        self._text(INFO, "Arming motors")
+        return ACCEPTED
+
+    def _disarm(self, force: bool) -> int:
+        if not self.armed:
+            return ACCEPTED
+        if not self.landed and not force:
+            self._text(CRITICAL, "Disarm: vehicle is flying")
+            return FAILED
+        self._do_disarm()
+        return ACCEPTED
+
+    def _do_disarm(self) -> None:
+        self.armed = False
+        self._text(INFO, "Disarming motors")
+
+    def _takeoff(self, alt_m: float) -> int:
+        if not self.armed or not self.landed or self.mode != GUIDED or alt_m <= 0:
+            return FAILED
+        target = self._nav.pos.copy()
+        target[2] = -alt_m + self._home_down_offset()
+        self._guided = _Guided(kind="takeoff", pos=target, yaw=self._nav.yaw, last_update=self._t)
+        self.landed = False
+        self._landed_since = None
+        self._text(INFO, f"Takeoff to {alt_m:.1f} m")
+        return ACCEPTED
+
+    def _home_down_offset(self) -> float:
+        """Home's down coordinate in the EKF frame (home moves to where the vehicle arms)."""
+        if self.home is None or self.origin is None:
+            return 0.0
+        return -(self.home.alt_amsl_m - self.origin.alt_amsl_m)
+
+    def position_target(self, t: float, target: PositionTargetLocal) -> None:
+        self._t = max(self._t, t)
+        if self.mode != GUIDED:
+            return  # ArduPilot drops it silently outside GUIDED
+        frame, mask = target.coordinate_frame, target.type_mask
+        g = self._guided
+        nav = self._nav
+        if frame not in (FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED):
+            self._guided = _Guided(kind="hold", pos=self._stopping_point(), yaw=nav.yaw, last_update=self._t)
+            return
+        body = frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
+        c, s = math.cos(nav.yaw), math.sin(nav.yaw)
+
+        def rot(x: float, y: float) -> tuple[float, float]:
+            return (c * x - s * y, s * x + c * y) if body else (x, y)
+
+        use_pos = (mask & IGNORE_POS) != IGNORE_POS
+        use_vel = (mask & IGNORE_VEL) != IGNORE_VEL
+        use_acc = (mask & IGNORE_ACC) != IGNORE_ACC
+        new = _Guided(last_update=t, yaw=g.yaw if g.yaw is not None else nav.yaw)
+        if use_pos:
+            x, y = rot(target.x, target.y)
+            offset = frame != FRAME_LOCAL_NED
+            base = nav.pos if offset else np.zeros(3)
+            new.kind = "position"
+            new.pos = base + np.array([x, y, target.z])
+            new.vel = np.array([*rot(target.vx, target.vy), target.vz]) if use_vel else None
+        elif use_vel:
+            new.kind = "velocity"
+            new.vel = np.array([*rot(target.vx, target.vy), target.vz])
+        elif use_acc:
+            new.kind = "velocity"  # acceleration alone: integrate from the current velocity
+            ax, ay = rot(target.afx, target.afy)
+            new.vel = nav.vel + 0.1 * np.array([ax, ay, target.afz])
+        else:
+            return
+        if not mask & IGNORE_YAW:
+            new.yaw = target.yaw + (nav.yaw if body else 0.0)
+            new.yaw_rate = 0.0
+        elif not mask & IGNORE_YAW_RATE:
+            new.yaw = None
+            new.yaw_rate = target.yaw_rate
+        # On the ground only a takeoff command lifts off (ArduPilot's ground handling): a
+        # setpoint stream replacing a takeoff in progress leaves the vehicle on the ground.
+        self._guided = new
+        vel = new.vel if new.vel is not None else np.zeros(3)
+        pos = new.pos if new.pos is not None else np.zeros(3)
+        self._echo = PositionTargetLocal(
+            int(t * 1000), 0, 0, FRAME_LOCAL_NED, mask, *pos, *vel, 0.0, 0.0, 0.0,
+            new.yaw if new.yaw is not None else 0.0, new.yaw_rate,
+        )  # fmt: skip
+
+    # ------------------------------------------------------------------ the periodic update
+    def update(self, t: float, nav: Nav, targets: FleetTargets, row: int) -> None:
+        dt = max(t - self._t, 0.0)
+        self._t = t
+        self._nav = nav
+        if self.origin is None and self.position_ok():
+            self.origin = self.home_start
+            self.home = self._current_location()
+            self._text(INFO, "EKF3 IMU0 origin set")
+            self._text(INFO, "EKF3 IMU0 is using GPS")
+        self._battery(dt)
+        self._failsafes()
+        self._prearm_report()
+        self._land_detector(nav, dt)
+        self._fill(targets, row)
+
+    def _current_location(self) -> Home:
+        from .sensors import ned_to_geodetic
+
+        h = self.home_start
+        lat, lon, alt = ned_to_geodetic(h.lat_deg, h.lon_deg, h.alt_amsl_m, *self._nav.pos)
+        return Home(float(lat), float(lon), float(alt), math.degrees(self._nav.yaw))
+
+    def _battery(self, dt: float) -> None:
+        self._batt_used_mah += self._battery_current() * dt / 3.6
+        v = self._battery_voltage()
+        p = self.params
+        state = 2 if v <= p["BATT_CRT_VOLT"] else (1 if v <= p["BATT_LOW_VOLT"] else 0)
+        if state > self._batt_state:
+            self._batt_state = state
+            word = "critical" if state == 2 else "low"
+            self._text(CRITICAL, f"Battery 1 is {word} {v:.2f}V used {self._batt_used_mah:.0f} mAh")
+            action = p["BATT_FS_CRT_ACT"] if state == 2 else (p["BATT_FS_LOW_ACT"] or p["FS_BATT_ENABLE"])
+            flying = self.armed and not self.landed
+            if flying and (action == 1 or (action == 2 and not self._enter_mode(RTL, "Battery failsafe"))):
+                self._enter_mode(LAND, "Battery failsafe")
+
+    def _failsafes(self) -> None:
+        p = self.params
+        seen = p["FS_GCS_ENABLE"] and self._gcs_last is not None and not self._gcs_failsafe
+        if seen and self._t - self._gcs_last > p["FS_GCS_TIMEOUT"] and self.armed and not self.landed:
+            self._gcs_failsafe = True
+            self._text(CRITICAL, "GCS Failsafe")
+            action = int(p["FS_GCS_ENABLE"])
+            if action == 5 or not self._enter_mode(RTL, "GCS Failsafe"):
+                self._enter_mode(LAND, "GCS Failsafe")
+
+    def _prearm_report(self) -> None:
+        if self.armed or self._t - self._last_prearm_report < PREARM_REPORT_S:
+            return
+        why = self._prearm_failure()
+        if why is None and not self.position_ok():
+            why = "Need Position Estimate"
+        if why:
+            self._last_prearm_report = self._t
+            self._text(CRITICAL, f"PreArm: {why}")
+
+    def _land_detector(self, nav: Nav, dt: float) -> None:
+        self._ground_time = self._ground_time + dt if nav.on_ground else 0.0
+        taking_off = self.mode == GUIDED and self._guided.kind == "takeoff"
+        if taking_off and self._t - self._guided.last_update < LIFTOFF_GRACE_S:
+            self._ground_time = 0.0
+        if not self.landed and self._ground_time >= LAND_DETECT_S:
+            self.landed = True
+            self._landed_since = self._t
+        if self.landed and not nav.on_ground and self.armed and nav.pos[2] < -0.3:
+            self.landed = False
+            self._landed_since = None
+        if self.armed and self.landed:
+            if self.mode == LAND or (self.mode == RTL and self._rtl_stage == "land"):
+                self._text(INFO, "Land complete")
+                self._do_disarm()
+            elif self._landed_since is not None and self._t - self._landed_since >= self.params["DISARM_DELAY"] > 0:
+                self._text(INFO, "Auto disarm: landed")
+                self._do_disarm()
+
+    # ------------------------------------------------------------------ targets
+    def _fill(self, tg: FleetTargets, i: int) -> None:
+        nav = self._nav
+        if not self.armed:
+            tg.motors[i] = MotorState.OFF
+            return
+        if self.landed and not self._wants_climb():
+            tg.motors[i] = MotorState.IDLE
+            tg.pos[i] = nav.pos
+            return
+        tg.motors[i] = MotorState.FLYING
+        tg.yaw_hold[i], tg.yaw[i], tg.yaw_rate[i] = True, self._hold_yaw, 0.0
+        tg.vel[i] = 0.0
+        mode = self.mode
+        if mode == STABILIZE:
+            tg.horizontal[i], tg.vertical[i], tg.throttle[i] = Horizontal.LEVEL, Vertical.THROTTLE, 0.0
+        elif mode == ALT_HOLD:
+            tg.horizontal[i], tg.vertical[i] = Horizontal.LEVEL, Vertical.POSITION
+            tg.pos[i] = (nav.pos[0], nav.pos[1], self._alt_hold_z)
+        elif mode in (LOITER, BRAKE):
+            tg.horizontal[i], tg.vertical[i] = Horizontal.POSITION, Vertical.POSITION
+            tg.pos[i] = self._hold_pos
+        elif mode == LAND:
+            self._fill_land(tg, i, self._hold_pos[:2])
+        elif mode == RTL:
+            self._fill_rtl(tg, i)
+        elif mode == GUIDED:
+            self._fill_guided(tg, i)
+
+    def _wants_climb(self) -> bool:
+        return self.mode == GUIDED and self._guided.kind == "takeoff"
+
+    def _fill_land(self, tg: FleetTargets, i: int, xy) -> None:
+        p = self.params
+        height = -(self._nav.pos[2] - self._home_down_offset())
+        high = (p["LAND_SPEED_HIGH"] or p["WPNAV_SPEED_DN"]) / 100.0
+        speed = high if height > LAND_SLOW_BELOW_M else p["LAND_SPEED"] / 100.0
+        tg.horizontal[i], tg.vertical[i] = Horizontal.POSITION, Vertical.VELOCITY
+        tg.pos[i] = (xy[0], xy[1], self._nav.pos[2])
+        tg.vel[i] = (0.0, 0.0, speed)
+
+    def _fill_rtl(self, tg: FleetTargets, i: int) -> None:
+        nav, p = self._nav, self.params
+        home_down = self._home_down_offset()
+        rtl_down = home_down - p["RTL_ALT"] / 100.0
+        climb_to = min(nav.pos[2], rtl_down)
+        home_xy = np.zeros(2)
+        if self.home is not None and self.origin is not None:
+            from .sensors import geodetic_to_ned
+
+            o = self.origin
+            n, e, _ = geodetic_to_ned(o.lat_deg, o.lon_deg, o.alt_amsl_m, self.home.lat_deg, self.home.lon_deg, 0.0)
+            home_xy = np.array([float(n), float(e)])
+        if self._rtl_stage == "climb":
+            tg.horizontal[i], tg.vertical[i] = Horizontal.POSITION, Vertical.POSITION
+            tg.pos[i] = (self._hold_pos[0], self._hold_pos[1], climb_to)
+            self._rtl_climb_z = climb_to
+            if abs(nav.pos[2] - climb_to) < 0.5:
+                self._rtl_stage = "return"
+        elif self._rtl_stage == "return":
+            to_home = home_xy - nav.pos[:2]
+            dist = float(np.linalg.norm(to_home))
+            speed = (p["RTL_SPEED"] or p["WPNAV_SPEED"]) / 100.0
+            tg.horizontal[i], tg.vertical[i] = Horizontal.VELOCITY, Vertical.POSITION
+            cruise = min(speed, math.sqrt(2 * p["WPNAV_ACCEL"] / 100.0 * dist))
+            tg.vel[i] = (*(to_home / max(dist, 1e-6) * cruise), 0.0)
+            tg.pos[i] = (home_xy[0], home_xy[1], self._rtl_climb_z)
+            if dist < 0.5:
+                self._rtl_stage = "land"
+                self._hold_pos = np.array([home_xy[0], home_xy[1], nav.pos[2]])
+        else:
+            self._fill_land(tg, i, self._hold_pos[:2])
+
+    def _fill_guided(self, tg: FleetTargets, i: int) -> None:
+        g = self._guided
+        nav = self._nav
+        if g.kind == "velocity" and self._t - g.last_update > self.params["GUID_TIMEOUT"]:
+            # GUID_TIMEOUT: the velocity target is zeroed; brake to a hover, stay in GUIDED.
+            g.vel = np.zeros(3)
+            g.yaw_rate = 0.0
+            if g.yaw is None:
+                g.yaw = nav.yaw
+        if g.yaw is None:
+            tg.yaw_hold[i], tg.yaw_rate[i] = False, g.yaw_rate
+        else:
+            tg.yaw_hold[i], tg.yaw[i] = True, g.yaw
+        if g.kind == "velocity" and g.vel is not None:
+            tg.horizontal[i], tg.vertical[i] = Horizontal.VELOCITY, Vertical.VELOCITY
+            tg.vel[i] = g.vel
+            tg.pos[i] = nav.pos
+        else:
+            tg.horizontal[i], tg.vertical[i] = Horizontal.POSITION, Vertical.POSITION
+            tg.pos[i] = g.pos if g.pos is not None else self._hold_pos
+            tg.vel[i] = g.vel if g.vel is not None else 0.0
+            if g.kind == "takeoff":
+                tg.horizontal[i] = Horizontal.POSITION
+                if abs(nav.pos[2] - g.pos[2]) < 0.2:
+                    g.kind = "position"
+
+    # ------------------------------------------------------------------ status
+    def landed_state(self) -> int:
+        if self.landed:
+            return ON_GROUND
+        if self.mode == GUIDED and self._guided.kind == "takeoff":
+            return TAKING_OFF
+        if self.mode == LAND or (self.mode == RTL and self._rtl_stage == "land"):
+            return LANDING
+        return IN_AIR
+
+    def status(self) -> Status:
+        base = CUSTOM_MODE_ENABLED | STABILIZE_ENABLED | MANUAL_INPUT
+        if self.armed:
+            base |= SAFETY_ARMED
+        if self.mode == GUIDED:
+            base |= GUIDED_ENABLED
+        present = GYRO | ACCEL | MAG | BARO | GPS | RC | AHRS | BATTERY | PREARM
+        health = GYRO | ACCEL | MAG | BARO | RC | BATTERY
+        if self.gps_fix() >= 3:
+            health |= GPS
+        if self.position_ok():
+            health |= AHRS
+        if self._prearm_failure() is None and (self.mode not in NEEDS_POSITION or self.position_ok()):
+            health |= PREARM
+        failsafe = self._gcs_failsafe or self._batt_state > 0
+        state = STATE_CRITICAL if failsafe and self.armed else (ACTIVE if self.armed else STANDBY)
+        v = self._battery_voltage()
+        cap = max(self.params["BATT_CAPACITY"], 1.0)
+        return Status(
+            time_s=self._t,
+            custom_mode=self.mode,
+            base_mode=base,
+            system_status=state,
+            armed=self.armed,
+            landed_state=self.landed_state(),
+            sensors_present=present,
+            sensors_enabled=present,
+            sensors_health=health,
+            battery_voltage_v=v,
+            battery_current_a=self._battery_current(),
+            battery_remaining_pct=int(max(0.0, 100.0 * (1 - self._batt_used_mah / cap))),
+            gps_fix=self.gps_fix(),
+            satellites=12 if self.gps_fix() >= 3 else 0,
+            ekf_origin_set=self.origin is not None,
+            home_set=self.home is not None,
+            home=self.home,
+            origin=self.origin,
+            target_echo=self._echo if self.mode == GUIDED else None,
+        )

@@ -1,0 +1,97 @@
+"""Sensors and the navigation estimate the autopilot flies on, for a whole fleet.
+
+Each vehicle's truth position is NED relative to its own start point; the GPS turns it into
+WGS84 through that vehicle's home. The estimate is the truth plus a slowly wandering GPS
+error (first-order Gauss-Markov, like an EKF fusing GPS into an IMU solution), so it is
+smooth between the 5-10 Hz GPS fixes while GPS_RAW_INT shows the raw, noisier samples.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# WGS84
+_A = 6378137.0
+_E2 = 6.69437999014e-3
+
+
+def radii(lat_deg: float) -> tuple[float, float]:
+    """Meridian and prime-vertical radii of curvature at a latitude (m)."""
+    s = math.sin(math.radians(lat_deg))
+    w = math.sqrt(1.0 - _E2 * s * s)
+    return _A * (1.0 - _E2) / w**3, _A / w
+
+
+def ned_to_geodetic(lat0: float, lon0: float, alt0: float, north, east, down):
+    """Local tangent-plane offsets from (lat0, lon0, alt0) to WGS84 (deg, deg, m AMSL).
+
+    Accurate to millimetres over the few kilometres a fleet spans."""
+    rm, rn = radii(lat0)
+    lat = lat0 + np.degrees(np.asarray(north) / rm)
+    lon = lon0 + np.degrees(np.asarray(east) / (rn * math.cos(math.radians(lat0))))
+    return lat, lon, alt0 - np.asarray(down)
+
+
+def geodetic_to_ned(lat0: float, lon0: float, alt0: float, lat, lon, alt):
+    rm, rn = radii(lat0)
+    north = np.radians(np.asarray(lat) - lat0) * rm
+    east = np.radians(np.asarray(lon) - lon0) * rn * math.cos(math.radians(lat0))
+    return north, east, alt0 - np.asarray(alt)
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    gps_sigma_m: float = 0.3  # horizontal, 1 sigma
+    gps_vertical_sigma_m: float = 0.5
+    gps_tau_s: float = 20.0  # correlation time of the GPS error
+    gps_raw_sigma_m: float = 0.15  # extra white noise on raw fixes
+    baro_sigma_m: float = 0.05
+    heading_sigma_rad: float = math.radians(0.3)
+
+
+class FleetSensors:
+    """Seeded sensor errors for N vehicles; `advance(dt)` moves the error processes."""
+
+    def __init__(self, n: int, seed: int, noise: SensorNoise = SensorNoise()):
+        self.n = n
+        self.noise = noise
+        self._rng = np.random.default_rng(seed)
+        self.gps_error = self._rng.normal(0.0, 1.0, (n, 3)) * np.array(
+            [noise.gps_sigma_m, noise.gps_sigma_m, noise.gps_vertical_sigma_m]
+        )
+        self.baro_bias = self._rng.normal(0.0, noise.baro_sigma_m, n)
+        self.heading_error = self._rng.normal(0.0, noise.heading_sigma_rad, n)
+
+    def advance(self, dt: float) -> None:
+        nz = self.noise
+        phi = math.exp(-dt / nz.gps_tau_s)
+        q = math.sqrt(1.0 - phi * phi)
+        sig = np.array([nz.gps_sigma_m, nz.gps_sigma_m, nz.gps_vertical_sigma_m])
+        self.gps_error = phi * self.gps_error + q * sig * self._rng.normal(0.0, 1.0, (self.n, 3))
+        self.heading_error = phi * self.heading_error + q * nz.heading_sigma_rad * self._rng.normal(0.0, 1.0, self.n)
+
+    def raw_gps_offsets(self) -> np.ndarray:
+        """(N, 3) error of a raw GPS fix taken now: the slow error plus white noise."""
+        return self.gps_error + self._rng.normal(0.0, self.noise.gps_raw_sigma_m, (self.n, 3))
+
+    def baro_noise(self) -> np.ndarray:
+        return self.baro_bias + self._rng.normal(0.0, self.noise.baro_sigma_m, self.n)
+
+    def set_gps_sigma(self, sigma_m: np.ndarray | float) -> None:
+        """SIM_GPS_NOISE can change in flight; rescale the process."""
+        old = self.noise.gps_sigma_m
+        self.noise = SensorNoise(**{**self.noise.__dict__, "gps_sigma_m": float(np.max(sigma_m))})
+        if old > 0:
+            self.gps_error[:, :2] *= self.noise.gps_sigma_m / old
+
+
+def euler_from_quat(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 4) w, x, y, z body FRD -> NED quaternions to roll, pitch, yaw (ZYX)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw

@@ -64,6 +64,7 @@ TARGET_P3_SPEEDUP = 40.0
 TARGET_P30_P99_MS = 5.0
 TARGET_READY_S = 0.2
 
+COST_REL_TOL = 1e-4  # cost differences below this (relative) are tolerance noise (SQP tol 1e-6, IPOPT 1e-8)
 IPOPT_OPTS: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
 
 
@@ -168,6 +169,7 @@ class Probe:
     margin_used: list[float] = field(default_factory=list)
     u0: list[np.ndarray] = field(default_factory=list)
     instances: list[Instance] = field(default_factory=list)
+    controllers: list[AgentController] = field(default_factory=list)
 
 
 def _instrumented(probe: Probe) -> type[AgentController]:
@@ -176,6 +178,7 @@ def _instrumented(probe: Probe) -> type[AgentController]:
     class BenchController(AgentController):
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
+            probe.controllers.append(self)
             sol = self.solver
             inner: Callable[[], RawSolution] = sol.solve
             if probe.record:
@@ -226,6 +229,18 @@ def _patched_controller(cls: type[AgentController]) -> Iterator[None]:
         sim_mod.AgentController = saved  # type: ignore[misc]
 
 
+def _release_slots(controllers: Sequence[AgentController]) -> None:
+    """Give the compiled solvers' memory slots back (CompiledSolver never releases its slot, and a
+    library has 64 per process: 25 agents x several runs would run out)."""
+    for ctl in controllers:
+        sol = ctl.solver
+        lib, mem = getattr(sol, "_lib", None), getattr(sol, "_mem", None)
+        release = getattr(lib, "ndmpc_release", None) if lib is not None else None
+        if release is not None and isinstance(mem, int) and mem >= 0:
+            release(mem)
+            sol._mem = -1  # type: ignore[attr-defined]
+
+
 @dataclass
 class RunResult:
     probe: Probe
@@ -236,8 +251,12 @@ class RunResult:
 def run_closed_loop(case: Case, record: bool) -> RunResult:
     probe = Probe(record=record)
     t = time.perf_counter()
-    with _patched_controller(_instrumented(probe)):
-        trace = sim_mod.simulate(case.scenario)
+    try:
+        with _patched_controller(_instrumented(probe)):
+            trace = sim_mod.simulate(case.scenario)
+    finally:
+        _release_slots(probe.controllers)
+        probe.controllers.clear()
     wall = time.perf_counter() - t
     if not probe.whole_s:
         raise RuntimeError(
@@ -246,13 +265,24 @@ def run_closed_loop(case: Case, record: bool) -> RunResult:
     return RunResult(probe, trace, wall)
 
 
-def min_separation_m(trace: sim_mod.Trace) -> float:
-    xy = trace.q[:, :, :2]
-    diff = xy[:, :, None, :] - xy[:, None, :, :]
-    dist = np.hypot(diff[..., 0], diff[..., 1])
+def min_separation_m(trace: sim_mod.Trace, dims: int = 2) -> float:
+    """Closest pair over the run: horizontal (dims 2, what (17) constrains) or 3-D."""
+    pos = trace.q[:, :, :dims]
+    dist = np.sqrt(np.sum((pos[:, :, None, :] - pos[:, None, :, :]) ** 2, axis=-1))
     n = dist.shape[1]
     dist[:, np.arange(n), np.arange(n)] = np.inf
     return float(dist.min())
+
+
+def phases(runs: Sequence[Sequence[float]], n_agents: int, steps: int) -> dict[str, dict[str, float]]:
+    """solve_time_s over the transient (first 10% of the steps) and the rest, runs pooled."""
+    cut = max(1, steps // 10)
+    per = [np.asarray(r, dtype=float).reshape(steps, n_agents) for r in runs]
+    first, rest = np.concatenate([a[:cut] for a in per]), np.concatenate([a[cut:] for a in per])
+    out: dict[str, dict[str, float]] = {}
+    for name, part, k in (("first_10pct", first, cut), ("rest", rest, steps - cut)):
+        out[name] = {"steps": k, "median_ms": ms(part, 50), "p99_ms": ms(part, 99), "max_ms": ms(part, 100)}
+    return out
 
 
 def final_formation_error_m(trace: sim_mod.Trace) -> float:
@@ -267,7 +297,6 @@ class IpoptResult:
     indices: list[int]  # into the recorded instances
     stride: int
     wall_s: list[float]
-    t_wall_total_s: list[float]
     success: list[bool]
     statuses: dict[str, int]
     iterations: list[int]
@@ -276,15 +305,20 @@ class IpoptResult:
     compared: int
     worst: dict[str, Any]
     build_s: float
+    ipopt_lower_cost: int  # compared instances where IPOPT's cost is lower (relative COST_REL_TOL)
+    ours_lower_cost: int
+    disagree_ipopt_lower: int  # of the instances with |du0| > 2 mm/s
+    worst_cost: dict[str, Any]  # where our cost exceeds IPOPT's the most (relative)
 
 
-def run_ipopt(case: Case, instances: Sequence[Instance], n_agents: int) -> IpoptResult:
+def run_ipopt(case: Case, instances: Sequence[Instance], vehicles: Sequence[int]) -> IpoptResult:
     import casadi as ca
 
     t = time.perf_counter()
     nlp, _ = build_nlp(case.shape)
     solver = ca.nlpsol("bench_ipopt", "ipopt", nlp, IPOPT_OPTS)
     build = time.perf_counter() - t
+    cost = ca.Function("bench_cost", [nlp["x"], nlp["p"]], [nlp["f"]])
     stride = max(1, math.ceil(len(instances) / case.ipopt_max))
     idx = list(range(0, len(instances), stride))
 
@@ -292,10 +326,15 @@ def run_ipopt(case: Case, instances: Sequence[Instance], n_agents: int) -> Ipopt
         return solver(x0=inst.x0, p=inst.p, lbx=inst.lbx, ubx=inst.ubx, lbg=inst.lbg, ubg=inst.ubg)
 
     call(instances[idx[0]])  # warm-up, untimed
-    wall, twt, ok, iters, dtr, dyw = [], [], [], [], [], []
+    wall: list[float] = []
+    ok: list[bool] = []
+    iters: list[int] = []
+    dtr: list[float] = []
+    dyw: list[float] = []
     statuses: dict[str, int] = {}
     worst: dict[str, Any] = {"du_mm_s": -1.0}
-    compared = 0
+    compared = ip_lower = ours_lower = dis_ip_lower = 0
+    worst_cost: dict[str, Any] = {"excess": -np.inf}
     for i in idx:
         inst = instances[i]
         t = time.perf_counter()
@@ -306,7 +345,6 @@ def run_ipopt(case: Case, instances: Sequence[Instance], n_agents: int) -> Ipopt
         ok.append(success)
         statuses[str(st.get("return_status", "?"))] = statuses.get(str(st.get("return_status", "?")), 0) + 1
         iters.append(int(st.get("iter_count", -1)))
-        twt.append(float(st.get("t_wall_total", float("nan"))))
         if not (success and inst.status == 0):
             continue
         x_ip = np.asarray(sol["x"]).ravel()
@@ -315,16 +353,48 @@ def run_ipopt(case: Case, instances: Sequence[Instance], n_agents: int) -> Ipopt
         dtr.append(tr)
         dyw.append(yw)
         compared += 1
+        # IPOPT relaxes bounds by ~1e-8 and the soft form's linear slack penalty rewards that: compare costs at
+        # IPOPT's point clipped into the box
+        f_ip, f_ours = float(cost(np.clip(x_ip, inst.lbx, inst.ubx), inst.p)), float(cost(inst.x, inst.p))
+        rel = (f_ours - f_ip) / max(1.0, abs(f_ip))
+        ip_lower += rel > COST_REL_TOL
+        ours_lower += rel < -COST_REL_TOL
+        dis_ip_lower += tr > 2.0 and rel > COST_REL_TOL
+        if rel > worst_cost["excess"]:
+            k, a = divmod(inst.call, len(vehicles))
+            a = vehicles[a]
+            slack = float(np.max(inst.x[case.shape.n_u :], initial=0.0))
+            worst_cost = {"excess": rel, "step": k, "vehicle": a, "f_ours": f_ours, "f_ipopt": f_ip}
+            worst_cost |= {"du_mm_s": tr, "ours_slack_m": slack, "ours_iters": inst.iterations}
         if tr > worst["du_mm_s"]:
-            k, a = divmod(inst.call, n_agents)
+            k, a = divmod(inst.call, len(vehicles))
+            a = vehicles[a]
             worst = {
                 "du_mm_s": tr,
                 "step": k,
-                "agent_index": a,
+                "vehicle": a,
                 "ours_iters": inst.iterations,
                 "ipopt_iters": iters[-1],
+                "f_ours": f_ours,
+                "f_ipopt": f_ip,
             }
-    return IpoptResult(idx, stride, wall, twt, ok, statuses, iters, dtr, dyw, compared, worst, build)
+    return IpoptResult(
+        idx,
+        stride,
+        wall,
+        ok,
+        statuses,
+        iters,
+        dtr,
+        dyw,
+        compared,
+        worst,
+        build,
+        ip_lower,
+        ours_lower,
+        dis_ip_lower,
+        worst_cost,
+    )
 
 
 # --------------------------------------------------------------------------- build / load
@@ -423,19 +493,35 @@ def machine() -> dict[str, Any]:
     }
 
 
-def case_figures(case: Case, rec: RunResult, tim: RunResult, ip: IpoptResult, build: BuildResult) -> dict[str, Any]:
-    pr, pt = rec.probe, tim.probe
+def case_figures(
+    case: Case, rec: RunResult, tims: Sequence[RunResult], ip: IpoptResult, build: BuildResult
+) -> dict[str, Any]:
+    """Figures of one case; the timing runs (identical closed loops) are pooled."""
+    pr, tim = rec.probe, tims[-1]
+    pt = tim.probe
     n = len(pt.whole_s)
-    same = len(pr.u0) == n and all(np.array_equal(a, b) for a, b in zip(pr.u0, pt.u0, strict=True))
-    du_runs = max((float(np.max(np.abs(a - b))) for a, b in zip(pr.u0, pt.u0, strict=False)), default=float("nan"))
-    whole, result, raw = np.array(pt.whole_s), np.array(pt.result_s), np.array(pt.raw_s)
-    # ours on exactly the instances IPOPT solved (same call index in the timing run)
+    same = all(
+        len(pr.u0) == len(t.probe.u0) and all(np.array_equal(a, b) for a, b in zip(pr.u0, t.probe.u0, strict=True))
+        for t in tims
+    )
+    du_runs = max(
+        (float(np.max(np.abs(a - b))) for t in tims for a, b in zip(pr.u0, t.probe.u0, strict=False)),
+        default=float("nan"),
+    )
+    whole = np.concatenate([t.probe.whole_s for t in tims])
+    result = np.concatenate([t.probe.result_s for t in tims])
+    raw = np.concatenate([t.probe.raw_s for t in tims])
+    # ours on exactly the instances IPOPT solved (same call index in each timing run)
     sub_calls = [pr.instances[i].call for i in ip.indices]
-    raw_by_call = dict(zip(pt.raw_call, pt.raw_s, strict=True))
-    sub_result = result[sub_calls]
-    sub_whole = whole[sub_calls]
-    sub_raw = np.array([raw_by_call.get(c, np.nan) for c in sub_calls])
+    sub_result = np.concatenate([np.asarray(t.probe.result_s)[sub_calls] for t in tims])
+    sub_whole = np.concatenate([np.asarray(t.probe.whole_s)[sub_calls] for t in tims])
+    sub_raw_l: list[float] = []
+    for t in tims:
+        raw_by_call = dict(zip(t.probe.raw_call, t.probe.raw_s, strict=True))
+        sub_raw_l += [raw_by_call.get(c, np.nan) for c in sub_calls]
+    sub_raw = np.array(sub_raw_l)
     ip_wall = np.array(ip.wall_s)
+    steps, nv = case.scenario.model.steps, len(case.scenario.vehicles)
 
     def stat(a: np.ndarray) -> dict[str, float]:
         return {"median_ms": ms(a, 50), "p99_ms": ms(a, 99), "max_ms": ms(a, 100), "mean_ms": float(np.mean(a) * 1e3)}
@@ -465,9 +551,21 @@ def case_figures(case: Case, rec: RunResult, tim: RunResult, ip: IpoptResult, bu
             "result_solve_time": stat(result),
             "raw_compiled_call": stat(raw),
             "sim_wall_s": tim.wall_s,
+            "timing_runs": len(tims),
+            "per_run": [
+                {
+                    "solve_time_median_ms": ms(t.probe.result_s, 50),
+                    "solve_time_p99_ms": ms(t.probe.result_s, 99),
+                    "whole_call_p99_ms": ms(t.probe.whole_s, 99),
+                    "raw_p99_ms": ms(t.probe.raw_s, 99),
+                }
+                for t in tims
+            ],
             "recording_and_timing_runs_identical": bool(same),
             "max_u0_diff_between_runs": du_runs,
             "min_separation_m": min_separation_m(tim.trace),
+            "min_separation_3d_m": min_separation_m(tim.trace, 3),
+            "phases": phases([t.probe.result_s for t in tims], nv, steps) if n == nv * steps else {},
             "safe_distance_m": case.scenario.controller.safe_distance,
             "final_formation_error_m": final_formation_error_m(tim.trace),
             "max_margin_used_m": float(np.max(pt.margin_used)),
@@ -481,7 +579,6 @@ def case_figures(case: Case, rec: RunResult, tim: RunResult, ip: IpoptResult, bu
             "iterations_median": float(np.median(ip.iterations)),
             "iterations_max": int(np.max(ip.iterations)),
             "call": stat(ip_wall),
-            "t_wall_total": stat(np.array(ip.t_wall_total_s)),
             "nlpsol_build_s": ip.build_s,
             "ours_on_subset": {
                 "result_solve_time": stat(sub_result),
@@ -497,6 +594,10 @@ def case_figures(case: Case, rec: RunResult, tim: RunResult, ip: IpoptResult, bu
             "n_du_over_2mm_s": int(sum(1 for d in ip.du_trans_mm_s if d > 2.0)),
             "max_du_yaw_mrad_s": max(ip.du_yaw_mrad_s, default=float("nan")),
             "worst": ip.worst,
+            "ipopt_lower_cost": ip.ipopt_lower_cost,
+            "ours_lower_cost": ip.ours_lower_cost,
+            "disagree_ipopt_lower": ip.disagree_ipopt_lower,
+            "worst_cost": ip.worst_cost,
         },
         "build": {
             "cold": build.cold,
@@ -563,10 +664,10 @@ def print_report(console: Console, mach: dict[str, Any], figs: list[dict[str, An
         f"Python {mach['python']}, CasADi {mach['casadi']}, numpy {mach['numpy']}"
     )
 
-    t = Table(title="Our compiled solver, closed loop (per agent solve; ms)")
+    t = Table(title="Our compiled solver, closed loop (per agent solve, timing runs pooled; ms)")
     for col in (
         "case",
-        "solves",
+        "solves / run",
         "ok / fallback",
         "SQP it med/p99/max",
         "whole call med / p99 / max",
@@ -596,7 +697,7 @@ def print_report(console: Console, mach: dict[str, Any], figs: list[dict[str, An
     for col in (
         "case",
         "vehicles x steps",
-        "min separation (m)",
+        "min separation xy / 3-D (m)",
         "final |d - d_bar| xyz (m)",
         "max slack used (m)",
         "not converged",
@@ -609,7 +710,7 @@ def print_report(console: Console, mach: dict[str, Any], figs: list[dict[str, An
         t.add_row(
             f["case"],
             f"{f['vehicles']} x {f['steps']}",
-            f"{_f(o['min_separation_m'])} (d = {o['safe_distance_m']})",
+            f"{_f(o['min_separation_m'])} / {_f(o['min_separation_3d_m'])} (d = {o['safe_distance_m']})",
             _f(o["final_formation_error_m"], 4),
             _f(o["max_margin_used_m"], 4),
             str(o["not_converged"]),
@@ -617,6 +718,25 @@ def print_report(console: Console, mach: dict[str, Any], figs: list[dict[str, An
             _f(o["sim_wall_s"], 2),
         )
     console.print(t)
+    for f in figs:
+        runs = f["ours"]["per_run"]
+        console.print(
+            f"  {f['case']}: {len(runs)} timing runs pooled; per run solve_time_s median "
+            + ", ".join(_f(r["solve_time_median_ms"]) for r in runs)
+            + " / p99 "
+            + ", ".join(_f(r["solve_time_p99_ms"]) for r in runs)
+            + " / whole-call p99 "
+            + ", ".join(_f(r["whole_call_p99_ms"]) for r in runs)
+            + " ms"
+        )
+        ph = f["ours"]["phases"]
+        if ph:
+            a, b = ph["first_10pct"], ph["rest"]
+            console.print(
+                f"  {f['case']}: solve_time_s over the first {a['steps']} steps: median {_f(a['median_ms'])}, "
+                f"p99 {_f(a['p99_ms'])}, max {_f(a['max_ms'])} ms; over the other {b['steps']}: median "
+                f"{_f(b['median_ms'])}, p99 {_f(b['p99_ms'])}, max {_f(b['max_ms'])} ms"
+            )
 
     t = Table(title="CasADi IPOPT (default options) on the same recorded instances, warm-started from our x0 (ms)")
     for col in (
@@ -655,12 +775,26 @@ def print_report(console: Console, mach: dict[str, Any], figs: list[dict[str, An
         ip = f["ipopt"]
         statuses = ", ".join(f"{k}: {v}" for k, v in ip["return_status"].items())
         w = ip["worst"]
-        where = f"step {w['step']}, agent #{w['agent_index']}" if "step" in w else "-"
+        where = (
+            f"step {w['step']} V{w['vehicle']} (cost ours {w['f_ours']:.6g}, IPOPT {w['f_ipopt']:.6g}; "
+            f"SQP it {w['ours_iters']}, IPOPT it {w['ipopt_iters']})"
+            if "step" in w
+            else "-"
+        )
         console.print(
             f"  {f['case']}: IPOPT return status {statuses}; compared {ip['compared']} (both solved); "
-            f"{ip['n_du_over_2mm_s']} over 2 mm/s; worst at {where}; IPOPT internal t_wall_total median "
-            f"{_f(ip['t_wall_total']['median_ms'])} ms; nlpsol build {_f(ip['nlpsol_build_s'], 2)} s"
+            f"cost lower with IPOPT on {ip['ipopt_lower_cost']}, with ours on {ip['ours_lower_cost']} "
+            f"(rel. {COST_REL_TOL:g}); "
+            f"{ip['n_du_over_2mm_s']} over 2 mm/s ({ip['disagree_ipopt_lower']} of them with IPOPT's cost lower); "
+            f"largest |du0| at {where}; nlpsol build {_f(ip['nlpsol_build_s'], 2)} s"
         )
+        wc = ip["worst_cost"]
+        if "step" in wc:
+            console.print(
+                f"    our cost furthest above IPOPT's: step {wc['step']} V{wc['vehicle']}: "
+                f"{wc['f_ours']:.6g} vs {wc['f_ipopt']:.6g} (x{wc['f_ours'] / max(wc['f_ipopt'], 1e-12):.3g}), "
+                f"our slack {wc['ours_slack_m']:.3f} m, SQP it {wc['ours_iters']}, |du0| {wc['du_mm_s']:.1f} mm/s"
+            )
     console.print(
         "  du0: the first (applied) input, ours minus IPOPT, max over vx, vy, vz in mm/s (normalised units / Ts); "
         "ratios are IPOPT call time over ours on the same instances."
@@ -720,8 +854,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON to this path")
-    ap.add_argument("--steps-10hz", type=int, default=400, help="steps of the 10 Hz (p = 30) case (default 400)")
+    ap.add_argument("--steps-10hz", type=int, default=1500, help="steps of the 10 Hz (p = 30) case (default: all 1500)")
     ap.add_argument("--warm-runs", type=int, default=5, help="fresh subprocesses per shape for the warm ready time")
+    ap.add_argument("--repeats", type=int, default=3, help="timing runs per case, pooled (default 3)")
     ap.add_argument("--skip-cold", action="store_true", help="skip the cold (generate + compile) builds")
     args = ap.parse_args(argv)
 
@@ -734,9 +869,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         console.print(f"[dim]{case.name}: building/loading, closed loop, IPOPT ...[/]")
         build = measure_build(case, args.warm_runs, args.skip_cold)
         rec = run_closed_loop(case, record=True)  # also warms up code paths and caches
-        tim = run_closed_loop(case, record=False)
-        ip = run_ipopt(case, rec.probe.instances, len(case.scenario.vehicles))
-        figs.append(case_figures(case, rec, tim, ip, build))
+        tims = [run_closed_loop(case, record=False) for _ in range(max(1, args.repeats))]
+        ip = run_ipopt(case, rec.probe.instances, case.scenario.vehicles)
+        figs.append(case_figures(case, rec, tims, ip, build))
     tg = targets(figs)
     print_report(console, mach, figs, tg)
     total = time.perf_counter() - t_all

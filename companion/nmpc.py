@@ -167,8 +167,12 @@ class AgentController:
         nb = shape.n_blocks
         self._starts = np.asarray(shape.block_starts)
         self._block_of = np.repeat(np.arange(nb), shape.blocks)
-        self._lb_du = np.tile(-self._du_max, nb)
-        self._ub_du = np.tile(self._du_max, nb)
+        self._neg_du = -self._du_max
+        self._neg_u = -self._u_max
+        self._shift_idx = np.minimum(self._starts + 1, p - 1)
+        self._unblocked = nb == p
+        sol.lbx[:n_u] = np.tile(-self._du_max, nb)
+        sol.ubx[:n_u] = np.tile(self._du_max, nb)
         # Constant bounds: magnitude rows, collision rows, and the soft form's slacks (any
         # intrusion is allowed at a price, so the soft problem is always feasible).
         sol.lbg[: shape.n_mag] = -np.tile(self._u_max, nb - 1)
@@ -213,72 +217,98 @@ class AgentController:
             qo[i] = nb.broadcast.q
             uo[i] = _match_horizon(nb.broadcast.plan, p)
             radius[i] = nb.radius
-        n = len(others)
-        if n < m:  # empty slots: parked far away with no radius
-            qo[n:] = (FAR_AWAY, 0.0, 0.0, 0.0)
-            uo[n:] = 0.0
-            radius[n:] = 0.0
+        self._park(len(others))
         self._v_q_leader[:] = leader.q
         self._v_leader_plan[:] = _match_horizon(leader.plan, p)
         return self._solve_filled(q_self, u_applied, t0, deadline_s, force_failure)
 
+    def solve_stacked(
+        self,
+        q_self: np.ndarray,
+        u_applied: np.ndarray,
+        leader_q: np.ndarray,
+        leader_plan: np.ndarray,
+        others_q: np.ndarray,
+        others_plan: np.ndarray,
+        radius: np.ndarray,
+        *,
+        deadline_s: float | None = None,
+    ) -> NmpcResult:
+        """`solve` with the neighbours already stacked: (n, 4), (n, p, 4), (n,), n <= slots.
+        A peer table that keeps its rows in arrays calls this and skips the per-peer copies."""
+        t0 = self._timer()
+        n = len(others_q)
+        self._v_q_others[:n] = others_q
+        self._v_others_plan[:n] = others_plan
+        self._v_radius[:n] = radius
+        self._park(n)
+        self._v_q_leader[:] = leader_q
+        self._v_leader_plan[:] = leader_plan
+        return self._solve_filled(q_self, u_applied, t0, deadline_s, None)
+
+    def _park(self, n: int) -> None:
+        """Empty slots: far away with no radius, so their rows never bind."""
+        if n < self.shape.n_others:
+            self._v_q_others[n:] = (FAR_AWAY, 0.0, 0.0, 0.0)
+            self._v_others_plan[n:] = 0.0
+            self._v_radius[n:] = 0.0
+
     def _solve_filled(self, q_self, u_applied, t0, deadline_s, force_failure) -> NmpcResult:
-        shape, sol = self.shape, self.solver
-        p, n_u = shape.horizon, shape.n_u
-        u_applied = np.asarray(u_applied, dtype=float)
+        sol = self.solver
+        n_u = self.shape.n_u
+        ua = np.asarray(u_applied, dtype=float)
         self._v_q_self[:] = q_self
-        self._v_u_applied[:] = u_applied
-        prev = self._mem.plan if self._mem.plan is not None else np.tile(u_applied, (p, 1))
+        self._v_u_applied[:] = ua
+        mem = self._mem
+        prev = mem.plan if mem.plan is not None else np.tile(ua, (self.shape.horizon, 1))
         self._v_prev_plan[:] = prev[1:]  # u_{k..k+p-2|k-1}, for the lambda term
-        # Increment boxes are the rate bounds; the first stage's also holds the magnitude
-        # bound, both against the input actually applied.
+        # Increment boxes are the rate bounds (set once); the first stage's box also holds
+        # the magnitude bound, both against the input actually applied.
         lb, ub = sol.lbx, sol.ubx
-        lb[:n_u], ub[:n_u] = self._lb_du, self._ub_du
-        lo0 = np.maximum(-self._du_max, -self._u_max - u_applied)
+        lo0 = np.maximum(self._neg_du, self._neg_u - ua)
         lb[:4] = lo0
-        ub[:4] = np.maximum(np.minimum(self._du_max, self._u_max - u_applied), lo0)
+        ub[:4] = np.maximum(np.minimum(self._du_max, self._u_max - ua), lo0)
         x0 = sol.x0
-        shifted = prev[np.minimum(self._starts + 1, p - 1)]  # the shifted plan at block starts
-        x0[:n_u] = np.diff(shifted, axis=0, prepend=u_applied[None]).ravel()
-        x0[n_u:] = 0.0
+        shifted = prev[self._shift_idx]  # the shifted previous plan at block starts
+        x0[:4] = shifted[0] - ua
+        x0[4:n_u] = (shifted[1:] - shifted[:-1]).ravel()
         np.clip(x0, lb, ub, out=x0)
-        if self._mem.lam_x is None:
+        if mem.lam_x is None:
             sol.lam_x0[:] = 0.0
             sol.lam_g0[:] = 0.0
 
         raw = sol.solve()
+        x = raw.x
+        g = raw.g
+        viol = max(float(np.max(np.maximum(lb - x, x - ub))), float(np.max(np.maximum(sol.lbg - g, g - sol.ubg))))
         elapsed = self._timer() - t0
-        viol = max(
-            float(np.max(np.maximum(lb - raw.x, raw.x - ub))),
-            float(np.max(np.maximum(sol.lbg - raw.g, raw.g - sol.ubg), initial=0.0)),
-        )
         reason = ""
         if force_failure:
             reason = force_failure
-        elif raw.status != 0 or not np.isfinite(viol):
+        elif raw.status != 0 or viol != viol:
             reason = f"solver status {raw.status}"
         elif viol > FEAS_TOL:
             reason = f"infeasible (violation {viol:.2e})"
         elif deadline_s is not None and elapsed > deadline_s:
             reason = f"deadline ({elapsed * 1e3:.2f} ms > {deadline_s * 1e3:.2f} ms)"
         if not reason:
-            plan = self._expand(raw.x, u_applied)
+            per_block = ua + np.cumsum(x[:n_u].reshape(-1, 4), axis=0)
+            plan = per_block if self._unblocked else per_block[self._block_of]
             sol.lam_x0[:] = raw.lam_x  # warm duals for the next solve
             sol.lam_g0[:] = raw.lam_g
-            self._mem.lam_x = raw.lam_x
-            self._mem.plan = plan
-            used = float(np.max(raw.x[n_u:], initial=0.0))
+            mem.lam_x = raw.lam_x
+            mem.plan = plan
             return NmpcResult(
                 plan,
                 True,
                 raw.f,
                 raw.iterations,
-                elapsed,
+                self._timer() - t0,
                 max_violation=viol,
-                margin_used_m=used,
+                margin_used_m=float(x[n_u]) if self.shape.n_slack else 0.0,
                 converged=raw.iterations < MAX_SQP_ITER,
             )
-        fb_plan, kind = self._fallback(prev, u_applied)
+        fb_plan, kind = self._fallback(prev, ua)
         self._mem = _Memory(plan=fb_plan)
         return NmpcResult(fb_plan, False, raw.f, raw.iterations, self._timer() - t0, kind, reason, max_violation=viol)
 

@@ -21,7 +21,7 @@ FAR_AWAY = 1.0e4  # where an empty collision slot is parked
 class CollisionForm(StrEnum):
     ONE_STEP = "one_step"  # the paper's (17): next position against l's extrapolated one
     HORIZON = "horizon"  # every stage against l's broadcast predicted path, hard
-    SOFT = "soft"  # every stage, with a penalised slack per other vehicle
+    SOFT = "soft"  # every stage, with one penalised slack: the worst intrusion
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,9 @@ class ProblemShape:
 
     @property
     def n_slack(self) -> int:
-        return self.n_others if self.collision is CollisionForm.SOFT else 0
+        # One slack for all collision rows: it prices the worst intrusion, and the QP stays
+        # as small as the hard form's however many vehicles there are.
+        return 1 if self.collision is CollisionForm.SOFT and self.n_others else 0
 
     @property
     def n_x(self) -> int:
@@ -223,7 +225,7 @@ def build_nlp(shape: ProblemShape):
         else:
             for h in range(p):
                 dist = _dist_xy(own_path[h], path[h]) - radius[l_]
-                g.append(dist + S[l_] if shape.n_slack else dist)
+                g.append(dist + S[0] if shape.n_slack else dist)
     g = ca.vertcat(*g) if g else ca.SX(0, 1)
 
     lam_f = ca.SX.sym("lam_f")

@@ -8,6 +8,7 @@ CasADi nor the compiler: loading is a dlopen.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import json
@@ -24,8 +25,8 @@ import numpy as np
 
 from .nmpc_problem import ParamLayout, ProblemShape, build_nlp
 
-FORMULATION_VERSION = "16"  # bump when build_nlp changes what it generates
-MAX_SQP_ITER = 20
+FORMULATION_VERSION = "17"  # bump when build_nlp changes what it generates
+MAX_SQP_ITER = 10
 SQP_TOL = 1e-6
 FUNC = "ndmpc"
 
@@ -216,6 +217,16 @@ class CompiledSolver:
         if self._g_fn(self._g_arg, self._g_res, self._g_iw, self._g_w, 0):
             raise SolverBuildError("evaluating the constraints failed")
         return self._g_out.copy()
+
+    def close(self) -> None:
+        """Give the memory slot back to the library (64 per process)."""
+        if self._mem >= 0:
+            self._lib[f"{FUNC}_release"](self._mem)
+            self._mem = -1
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):  # at interpreter shutdown the library may be gone
+            self.close()
 
     def solve(self) -> RawSolution:
         """Solve with whatever the input buffers hold now."""

@@ -13,8 +13,10 @@
 #   samples show converged displacements rather than the lag of a turn in progress.
 # - Collision avoidance uses the `soft` form (every stage of the horizon against each other
 #   vehicle's broadcast plan, radius d + sqrt(2) * a_max * Ts^2 = 1.10 m, a heavily
-#   penalised slack per vehicle). The paper's one-step form is infeasible at some instants
-#   of this crossing start (speed changes only 0.25 m/s per step); the soft form never is.
+#   penalised slack per vehicle). The paper's one-step form is infeasible at two instants
+#   of this crossing start (speed changes only 0.25 m/s per step): measured, two braking
+#   fallbacks and two vehicles 0.53 m apart. The soft form is never infeasible; here it
+#   keeps every pair at >= 1.10 m.
 # - Start: a line abreast 2 m behind V0 with the wings swapped (V2/V4 on the right, V3/V5
 #   on the left, where the other wing belongs) at mixed heights 0 or 3 m, so vehicles must
 #   climb and cross; V0 flies at 3 m.

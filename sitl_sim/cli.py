@@ -1,10 +1,98 @@
-"""`sitl-sim`: entry point; the vehicle and fleet commands arrive with the SITL (issue 3)."""
+"""`sitl-sim`: simulated ArduCopter vehicles speaking MAVLink 2.
+
+Port scheme of ArduPilot's SITL: instance I has sysid I and serves MAVLink on TCP
+5760 + 10 * I; `--out udp:HOST:PORT` pushes it to a UDP listener the way
+`--serial0 udpclient:HOST:PORT` does (MAVProxy and MAVSDK `udpin` listen there).
+"""
 
 from __future__ import annotations
 
+import sys
+
 import click
+
+from .autopilot_api import Home
+from .fleet_sim import VehicleSpec
+from .runner import LinkPlan, RunConfig, fleet_specs, parse_home, parse_udp, serve_forever
+
+DEFAULT_HOME = "43.6158,13.5189,100,0"  # Ancona, where the paper comes from
+
+
+def _params(items: tuple[str, ...]) -> dict[str, float]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip().upper()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise click.BadParameter(f"{item!r}: want NAME=VALUE", param_hint="--param")
+    return out
+
+
+def _key(hexkey: str | None) -> bytes | None:
+    if hexkey is None:
+        return None
+    try:
+        key = bytes.fromhex(hexkey)
+    except ValueError:
+        raise click.BadParameter("not hexadecimal", param_hint="--signing-key") from None
+    if len(key) != 32:
+        raise click.BadParameter(f"{len(key)} bytes, a MAVLink 2 key has 32", param_hint="--signing-key")
+    return key
 
 
 @click.group()
 def main() -> None:
-    """Bundled SITL fleet (not yet built: see the project's issues)."""
+    """Bundled SITL: quadrotor physics and an ArduCopter-like autopilot over MAVLink 2."""
+
+
+@main.command()
+@click.option("--instance", "-I", type=click.IntRange(0, 250), default=0, show_default=True)
+@click.option("--sysid", type=click.IntRange(1, 250), help="default: the instance (1 for instance 0)")
+@click.option("--home", default=DEFAULT_HOME, show_default=True, help="LAT,LON,ALT,HDG")
+@click.option(
+    "--speedup", type=float, default=1.0, show_default=True, help="simulated/real time; 0 = as fast as possible"
+)
+@click.option("--out", "outs", multiple=True, help="udp:HOST:PORT, repeatable")
+@click.option("--host", default="127.0.0.1", show_default=True, help="address the TCP server binds")
+@click.option("--tcp-port", type=click.IntRange(0, 65535), help="default 5760 + 10 * instance")
+@click.option("--param", "params", multiple=True, help="NAME=VALUE at boot, repeatable")
+@click.option("--signing-key", help="64 hex digits: MAVLink 2 signing")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--duration", type=float, help="stop after this many simulated seconds")
+def vehicle(instance, sysid, home, speedup, outs, host, tcp_port, params, signing_key, seed, duration) -> None:
+    """One simulated vehicle."""
+    try:
+        lat, lon, alt, hdg = parse_home(home)
+        udp = tuple(parse_udp(o) for o in outs)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+    spec = VehicleSpec(instance, sysid or max(instance, 1), Home(lat, lon, alt, hdg), _params(params))
+    plan = LinkPlan(host=host, tcp_port=tcp_port, udp_out=udp, signing_key=_key(signing_key))
+    sys.exit(serve_forever(RunConfig([spec], [plan], speedup=speedup, seed=seed, duration_s=duration)))
+
+
+@main.command()
+@click.option("--count", "-n", type=click.IntRange(1, 200), required=True)
+@click.option("--home", default=DEFAULT_HOME, show_default=True, help="LAT,LON,ALT,HDG of the first vehicle")
+@click.option("--spacing", type=float, default=5.0, show_default=True, help="m between vehicles, in a row east")
+@click.option("--speedup", type=float, default=1.0, show_default=True)
+@click.option("--out-base", default=None, help="udp:HOST:PORT for instance 1; instance I gets PORT + 10 * (I - 1)")
+@click.option("--host", default="127.0.0.1", show_default=True)
+@click.option("--param", "params", multiple=True, help="NAME=VALUE for every vehicle")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--duration", type=float)
+def fleet(count, home, spacing, speedup, out_base, host, params, seed, duration) -> None:
+    """N vehicles in one process (instances 1..N, sysid = instance)."""
+    try:
+        base_home = parse_home(home)
+        out = parse_udp(out_base) if out_base else None
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+    specs, instances = fleet_specs(count, base_home, spacing)
+    extra = _params(params)
+    specs = [VehicleSpec(s.instance, s.sysid, s.home, extra) for s in specs]
+    plans = [LinkPlan(host=host, udp_out=((out[0], out[1] + 10 * (i - 1)),) if out else ()) for i in instances]
+    sys.exit(serve_forever(RunConfig(specs, plans, speedup=speedup, seed=seed, duration_s=duration)))

@@ -190,7 +190,7 @@ class CascadedController:
             closing = np.einsum("ni,ni->n", vel_s - vel_ff, unit)
             corr = np.minimum(corr + _sqrt_rate_bias(dist, corr, closing, k_v, amax) / k_v, limits.max_speed_xy)
             vel_pos = _limit_norm(vel_ff + unit * corr[:, None], limits.max_speed_xy)
-            acc_target = _limit_norm((vel_pos - vel_s) * k_v, amax)
+            acc_target = _limit_norm((vel_pos - vel_s) * np.asarray(k_v)[..., None], amax)  # k_v: scalar or (N,)
         if not position.all():
             # the square-root controller on the velocity error eases into and out of the ramp
             verr = vel_ff - vel_s

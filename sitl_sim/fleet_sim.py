@@ -24,8 +24,8 @@ from .parameters import ParamTable
 from .sensors import FleetSensors, SensorNoise, euler_from_quat, ned_to_geodetic
 from .types import ControlLimits, FleetTargets, FleetTruth
 
-PHYSICS_HZ = 400
-AUTOPILOT_HZ = 100
+PHYSICS_HZ = 200
+AUTOPILOT_HZ = 50
 TELEMETRY_HZ = 50
 
 

@@ -47,6 +47,7 @@ class SensorNoise:
     gps_sigma_m: float = 0.3  # horizontal, 1 sigma
     gps_vertical_sigma_m: float = 0.5
     gps_tau_s: float = 20.0  # correlation time of the GPS error
+    ekf_smoothing_s: float = 5.0  # the EKF's lag on GPS: its output error is smooth, not jittery
     gps_raw_sigma_m: float = 0.15  # extra white noise on raw fixes
     baro_sigma_m: float = 0.05
     heading_sigma_rad: float = math.radians(0.3)
@@ -59,9 +60,10 @@ class FleetSensors:
         self.n = n
         self.noise = noise
         self._rng = np.random.default_rng(seed)
-        self.gps_error = self._rng.normal(0.0, 1.0, (n, 3)) * np.array(
+        self._gps_process = self._rng.normal(0.0, 1.0, (n, 3)) * np.array(
             [noise.gps_sigma_m, noise.gps_sigma_m, noise.gps_vertical_sigma_m]
         )
+        self.gps_error = self._gps_process.copy()  # what the estimate carries: a smoothed copy
         self.baro_bias = self._rng.normal(0.0, noise.baro_sigma_m, n)
         self.heading_error = self._rng.normal(0.0, noise.heading_sigma_rad, n)
 
@@ -70,12 +72,16 @@ class FleetSensors:
         phi = math.exp(-dt / nz.gps_tau_s)
         q = math.sqrt(1.0 - phi * phi)
         sig = np.array([nz.gps_sigma_m, nz.gps_sigma_m, nz.gps_vertical_sigma_m])
-        self.gps_error = phi * self.gps_error + q * sig * self._rng.normal(0.0, 1.0, (self.n, 3))
+        self._gps_process = phi * self._gps_process + q * sig * self._rng.normal(0.0, 1.0, (self.n, 3))
+        # A Gauss-Markov error has no derivative: fed to a position loop it reads as metres per
+        # second of velocity noise. The EKF's output follows GPS through a lag instead.
+        alpha = min(dt / nz.ekf_smoothing_s, 1.0)
+        self.gps_error += alpha * (self._gps_process - self.gps_error)
         self.heading_error = phi * self.heading_error + q * nz.heading_sigma_rad * self._rng.normal(0.0, 1.0, self.n)
 
     def raw_gps_offsets(self) -> np.ndarray:
         """(N, 3) error of a raw GPS fix taken now: the slow error plus white noise."""
-        return self.gps_error + self._rng.normal(0.0, self.noise.gps_raw_sigma_m, (self.n, 3))
+        return self._gps_process + self._rng.normal(0.0, self.noise.gps_raw_sigma_m, (self.n, 3))
 
     def baro_noise(self) -> np.ndarray:
         return self.baro_bias + self._rng.normal(0.0, self.noise.baro_sigma_m, self.n)
@@ -85,6 +91,7 @@ class FleetSensors:
         old = self.noise.gps_sigma_m
         self.noise = SensorNoise(**{**self.noise.__dict__, "gps_sigma_m": float(np.max(sigma_m))})
         if old > 0:
+            self._gps_process[:, :2] *= self.noise.gps_sigma_m / old
             self.gps_error[:, :2] *= self.noise.gps_sigma_m / old
 
 

@@ -83,10 +83,8 @@ async def run(cfg: RunConfig, stop: asyncio.Event | None = None, ready: asyncio.
             link = VehicleLink(sim.copters[i], sim.params[i], lambda: sim.t, conf)
             links.append(await stack.enter_async_context(link))
             outs = " ".join(f"udpout:{h}:{p}" for h, p in plan.udp_out)
-            print(
-                f"SITL vehicle instance={spec.instance} sysid={spec.sysid} tcp:{plan.host}:{link.tcp_port} {outs}".rstrip(),
-                flush=True,
-            )
+            where = f"tcp:{plan.host}:{link.tcp_port} {outs}".rstrip()
+            print(f"SITL vehicle instance={spec.instance} sysid={spec.sysid} {where}", flush=True)
         print(f"SITL READY vehicles={len(links)} speedup={cfg.speedup:g}", flush=True)
         if ready:
             ready.set()

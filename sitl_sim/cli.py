@@ -96,3 +96,7 @@ def fleet(count, home, spacing, speedup, out_base, host, params, seed, duration)
     specs = [VehicleSpec(s.instance, s.sysid, s.home, extra) for s in specs]
     plans = [LinkPlan(host=host, udp_out=((out[0], out[1] + 10 * (i - 1)),) if out else ()) for i in instances]
     sys.exit(serve_forever(RunConfig(specs, plans, speedup=speedup, seed=seed, duration_s=duration)))
+
+
+if __name__ == "__main__":
+    main()

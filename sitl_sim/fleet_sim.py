@@ -60,6 +60,16 @@ class VehicleView:
     gps_raw: tuple[float, float, float]  # lat, lon, alt of the last raw GPS fix
 
 
+def _geodetic(lat0: np.ndarray, lon0: np.ndarray, alt0: np.ndarray, ned: np.ndarray):
+    """ned_to_geodetic for a fleet, each vehicle from its own home."""
+    from .sensors import radii
+
+    rm, rn = np.vectorize(radii)(lat0)
+    lat = lat0 + np.degrees(ned[:, 0] / rm)
+    lon = lon0 + np.degrees(ned[:, 1] / (rn * np.cos(np.radians(lat0))))
+    return lat, lon, alt0 - ned[:, 2]
+
+
 def _limits_of(copters: list[Copter]) -> ControlLimits:
     """Per-vehicle limits as arrays: the controller broadcasts them over the fleet."""
     each = [c.limits() for c in copters]
@@ -173,33 +183,45 @@ class FleetSim:
             self._gps_next[i] = self.t + 1.0 / self.params[i]["SIM_GPS_HZ"]
 
     # ------------------------------------------------------------------ views
+    def views(self) -> list[VehicleView]:
+        """Every vehicle's state now, computed for the whole fleet at once."""
+        est = self.truth.pos + self.sensors.gps_error
+        lat0 = np.array([s.home.lat_deg for s in self.specs])
+        lon0 = np.array([s.home.lon_deg for s in self.specs])
+        alt0 = np.array([s.home.alt_amsl_m for s in self.specs])
+        lat, lon, alt = _geodetic(lat0, lon0, alt0, est)
+        tlat, tlon, talt = _geodetic(lat0, lon0, alt0, self.truth.pos)
+        roll, pitch, yaw = euler_from_quat(self.truth.quat)
+        yaw = (yaw + self.sensors.heading_error + math.pi) % (2 * math.pi) - math.pi
+        thr = self.motor_cmd.mean(axis=1)
+        out = []
+        for i in range(self.n):
+            home = self.copters[i].home or self.specs[i].home
+            out.append(
+                VehicleView(
+                    time_s=self.t,
+                    lat_deg=float(lat[i]),
+                    lon_deg=float(lon[i]),
+                    alt_amsl_m=float(alt[i]),
+                    relative_alt_m=float(alt[i]) - home.alt_amsl_m,
+                    pos_ned=tuple(est[i].tolist()),
+                    vel_ned=tuple(self.truth.vel[i].tolist()),
+                    roll=float(roll[i]),
+                    pitch=float(pitch[i]),
+                    yaw=float(yaw[i]),
+                    rates=tuple(self.truth.omega[i].tolist()),
+                    throttle=float(thr[i]),
+                    truth_pos_ned=tuple(self.truth.pos[i].tolist()),
+                    truth_lat_deg=float(tlat[i]),
+                    truth_lon_deg=float(tlon[i]),
+                    truth_alt_amsl_m=float(talt[i]),
+                    gps_raw=tuple(self._gps_raw[i].tolist()),
+                )
+            )
+        return out
+
     def view(self, i: int) -> VehicleView:
-        h = self.specs[i].home
-        est = self.truth.pos[i] + self.sensors.gps_error[i]
-        lat, lon, alt = ned_to_geodetic(h.lat_deg, h.lon_deg, h.alt_amsl_m, *est)
-        tlat, tlon, talt = ned_to_geodetic(h.lat_deg, h.lon_deg, h.alt_amsl_m, *self.truth.pos[i])
-        roll, pitch, yaw = (float(a[i]) for a in euler_from_quat(self.truth.quat[i : i + 1]))
-        yaw = (yaw + float(self.sensors.heading_error[i]) + math.pi) % (2 * math.pi) - math.pi
-        home = self.copters[i].home or h
-        return VehicleView(
-            time_s=self.t,
-            lat_deg=float(lat),
-            lon_deg=float(lon),
-            alt_amsl_m=float(alt),
-            relative_alt_m=float(alt) - home.alt_amsl_m,
-            pos_ned=tuple(float(x) for x in est),
-            vel_ned=tuple(float(x) for x in self.truth.vel[i]),
-            roll=roll,
-            pitch=pitch,
-            yaw=yaw,
-            rates=tuple(float(x) for x in self.truth.omega[i]),
-            throttle=float(self.motor_cmd[i].mean()),
-            truth_pos_ned=tuple(float(x) for x in self.truth.pos[i]),
-            truth_lat_deg=float(tlat),
-            truth_lon_deg=float(tlon),
-            truth_alt_amsl_m=float(talt),
-            gps_raw=tuple(float(x) for x in self._gps_raw[i]),
-        )
+        return self.views()[i]
 
     # ------------------------------------------------------------------ the paced loop
     async def run(self, on_tick: Callable[[float], None], stop: asyncio.Event) -> None:

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from .endpoint import LinkConfig, Telemetry, VehicleLink, tcp_port_for_instance
-from .fleet_sim import FleetSim, VehicleSpec
+from .fleet_sim import FleetSim, VehicleSpec, VehicleView
 
 log = logging.getLogger("sitl_sim")
 
@@ -43,8 +43,7 @@ class RunConfig:
     extra: dict = field(default_factory=dict)
 
 
-def telemetry_of(sim: FleetSim, i: int) -> Telemetry:
-    v = sim.view(i)
+def telemetry_of(v: VehicleView) -> Telemetry:
     vn, ve, vd = v.vel_ned
     return Telemetry(
         lat_deg=v.lat_deg,
@@ -90,8 +89,9 @@ async def run(cfg: RunConfig, stop: asyncio.Event | None = None, ready: asyncio.
             ready.set()
 
         def on_tick(t: float) -> None:
+            views = sim.views()
             for i, link in enumerate(links):
-                link.tick(t, sim.copters[i].status(), telemetry_of(sim, i))
+                link.tick(t, sim.copters[i].status(), telemetry_of(views[i]))
             if cfg.duration_s is not None and t >= cfg.duration_s:
                 stop.set()
 

@@ -31,6 +31,25 @@ def _params(items: tuple[str, ...]) -> dict[str, float]:
     return out
 
 
+def _scenario_specs(path: str, datum: tuple[float, float, float, float]):
+    """Vehicles where a scenario starts them: x east, y north of the datum, its heading."""
+    from companion.scenario import ScenarioError, load_scenario
+
+    from .runner import offset_home
+
+    try:
+        sc = load_scenario(path)
+    except ScenarioError as exc:
+        raise click.BadParameter(str(exc), param_hint="--scenario") from None
+    specs = []
+    for st in sorted(sc.model.start, key=lambda s: s.id):
+        lat, lon = offset_home(datum[0], datum[1], st.y, st.x)
+        # the scenario's heading is counter-clockwise from east, MAVLink's clockwise from north
+        hdg = (90.0 - st.heading_deg) % 360.0
+        specs.append(VehicleSpec(st.id, st.id, Home(lat, lon, datum[2], hdg)))
+    return specs, [s.instance for s in specs]
+
+
 def _key(hexkey: str | None) -> bytes | None:
     if hexkey is None:
         return None
@@ -75,7 +94,12 @@ def vehicle(instance, sysid, home, speedup, outs, host, tcp_port, params, signin
 
 
 @main.command()
-@click.option("--count", "-n", type=click.IntRange(1, 200), required=True)
+@click.option("--count", "-n", type=click.IntRange(1, 200), help="N vehicles in a row (or --scenario)")
+@click.option(
+    "--scenario",
+    type=click.Path(exists=True, dir_okay=False),
+    help="a scenario file: one vehicle per `start` entry, sysid = its id, placed at x east / y north of --home",
+)
 @click.option("--home", default=DEFAULT_HOME, show_default=True, help="LAT,LON,ALT,HDG of the first vehicle")
 @click.option("--spacing", type=float, default=5.0, show_default=True, help="m between vehicles, in a row east")
 @click.option("--speedup", type=float, default=1.0, show_default=True)
@@ -84,14 +108,19 @@ def vehicle(instance, sysid, home, speedup, outs, host, tcp_port, params, signin
 @click.option("--param", "params", multiple=True, help="NAME=VALUE for every vehicle")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--duration", type=float)
-def fleet(count, home, spacing, speedup, out_base, host, params, seed, duration) -> None:
+def fleet(count, scenario, home, spacing, speedup, out_base, host, params, seed, duration) -> None:
     """N vehicles in one process (instances 1..N, sysid = instance)."""
+    if (count is None) == (scenario is None):
+        raise click.UsageError("give either --count or --scenario")
     try:
         base_home = parse_home(home)
         out = parse_udp(out_base) if out_base else None
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None
-    specs, instances = fleet_specs(count, base_home, spacing)
+    if scenario:
+        specs, instances = _scenario_specs(scenario, base_home)
+    else:
+        specs, instances = fleet_specs(count, base_home, spacing)
     extra = _params(params)
     specs = [VehicleSpec(s.instance, s.sysid, s.home, extra) for s in specs]
     plans = [LinkPlan(host=host, udp_out=((out[0], out[1] + 10 * (i - 1)),) if out else ()) for i in instances]

@@ -13,33 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# WGS84
-_A = 6378137.0
-_E2 = 6.69437999014e-3
+from companion.geodesy import geodetic_to_ned, ned_to_geodetic, radii
 
-
-def radii(lat_deg: float) -> tuple[float, float]:
-    """Meridian and prime-vertical radii of curvature at a latitude (m)."""
-    s = math.sin(math.radians(lat_deg))
-    w = math.sqrt(1.0 - _E2 * s * s)
-    return _A * (1.0 - _E2) / w**3, _A / w
-
-
-def ned_to_geodetic(lat0: float, lon0: float, alt0: float, north, east, down):
-    """Local tangent-plane offsets from (lat0, lon0, alt0) to WGS84 (deg, deg, m AMSL).
-
-    Accurate to millimetres over the few kilometres a fleet spans."""
-    rm, rn = radii(lat0)
-    lat = lat0 + np.degrees(np.asarray(north) / rm)
-    lon = lon0 + np.degrees(np.asarray(east) / (rn * math.cos(math.radians(lat0))))
-    return lat, lon, alt0 - np.asarray(down)
-
-
-def geodetic_to_ned(lat0: float, lon0: float, alt0: float, lat, lon, alt):
-    rm, rn = radii(lat0)
-    north = np.radians(np.asarray(lat) - lat0) * rm
-    east = np.radians(np.asarray(lon) - lon0) * rn * math.cos(math.radians(lat0))
-    return north, east, alt0 - np.asarray(alt)
+__all__ = ["FleetSensors", "SensorNoise", "euler_from_quat", "geodetic_to_ned", "ned_to_geodetic", "radii"]
 
 
 @dataclass(frozen=True)

@@ -80,9 +80,13 @@ class Pose(_Strict):
 
 
 class ReferenceModel(_Strict):
-    """The virtual leader V0: constant forward speed and climb, a sinusoidal yaw rate."""
+    """The virtual leader V0: constant forward speed and climb, a sinusoidal yaw rate.
+
+    In flight V0 rests at `start` until `start_at_unix` (GPS time, which the autopilot's
+    clock follows) and flies from there; every companion computes it from the same numbers."""
 
     start: Pose = Pose()
+    start_at_unix: float | None = None
     speed_mps: NonNeg = 0.5
     climb_mps: float = 0.0
     yaw_rate: YawRateProfile = YawRateProfile()
@@ -118,9 +122,19 @@ class StartModel(Pose):
     id: Annotated[int, Field(ge=1, le=250)]
 
 
+class Datum(_Strict):
+    """WGS84 origin of the fleet frame (x east, y north, z up)."""
+
+    lat_deg: Annotated[float, Field(ge=-90, le=90)]
+    lon_deg: Annotated[float, Field(ge=-180, le=180)]
+    alt_amsl_m: float = 0.0
+
+
 class ScenarioModel(_Strict):
     name: str
     description: str = ""
+    fleet_id: Annotated[int, Field(ge=0, le=2**32 - 1)] = 1
+    datum: Datum | None = None
     ts_s: PosFloat
     steps: Annotated[int, Field(ge=1)]
     horizon: Annotated[int, Field(ge=1, le=100)]
@@ -151,6 +165,7 @@ class Scenario:
             safe_distance=model.collision.safe_distance_m,
             collision=model.collision.form,
         )
+        self._ref_cache = [model.reference.start.q()]
         radius = self.controller.base_radius()
         try:
             self.formation.check_spacing(radius)
@@ -177,6 +192,17 @@ class Scenario:
     def start_q(self) -> dict[int, np.ndarray]:
         return {s.id: s.q() for s in self.model.start}
 
+    def reference_state(self, k: int) -> np.ndarray:
+        """V0's configuration after k steps from its start (k <= 0: at the start)."""
+        if k > len(self._ref_cache) - 1:
+            from .geometry import step
+
+            q = self._ref_cache[-1]
+            for j in range(len(self._ref_cache) - 1, k):
+                q = step(q, self.reference_input(j))
+                self._ref_cache.append(q)
+        return self._ref_cache[max(k, 0)]
+
     def reference_input(self, k: int) -> np.ndarray:
         """V0's normalised input over [k Ts, (k+1) Ts)."""
         r, ts = self.model.reference, self.model.ts_s
@@ -188,7 +214,7 @@ class Scenario:
         return ts * np.array([r.speed_mps, 0.0, r.climb_mps, wr])
 
 
-def _format_validation(err: ValidationError, source: str) -> str:
+def format_validation_error(err: ValidationError, source: str) -> str:
     lines = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
@@ -203,7 +229,7 @@ def parse_scenario(data: object, source: str = "<scenario>") -> Scenario:
     try:
         model = ScenarioModel.model_validate(data)
     except ValidationError as exc:
-        raise ScenarioError(_format_validation(exc, source)) from None
+        raise ScenarioError(format_validation_error(exc, source)) from None
     return Scenario(model, source)
 
 

@@ -1,0 +1,207 @@
+"""The per-drone configuration: validated once at load into frozen typed values.
+
+An unknown key, a value out of range, a missing fleet or key file, or a vehicle that is
+not in the formation refuses to start, naming the file and the field. See
+configs/vehicle.example.yaml for every key.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .scenario import Scenario, ScenarioError, format_validation_error, load_scenario
+
+Pos = Annotated[float, Field(gt=0)]
+
+
+class ConfigError(ValueError):
+    """A configuration that is refused before flight."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class MavlinkConfig(_Strict):
+    url: str = Field(description="pymavlink-style: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, /dev/tty...,BAUD")
+    sysid: Annotated[int, Field(ge=1, le=255)] | None = None  # None: learned from the first autopilot heartbeat
+    stream_hz: Annotated[float, Field(ge=1, le=100)] = 20.0
+    link_timeout_s: Annotated[float, Field(gt=0, le=10)] = 1.0
+
+    @field_validator("url")
+    @classmethod
+    def _url(cls, v: str) -> str:
+        kind = v.split(":", 1)[0]
+        if kind in ("udpin", "udpout", "udp", "tcp"):
+            host, _, port = v.split(":", 1)[1].rpartition(":")
+            if not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(f"{v!r}: want {kind}:HOST:PORT")
+        elif not v.startswith("/dev/"):
+            raise ValueError(f"{v!r}: not a connection string (udpin:, udpout:, tcp:, or /dev/...,BAUD)")
+        return v
+
+
+class PeersConfig(_Strict):
+    group: str = "239.255.77.1"
+    port: Annotated[int, Field(ge=1024, le=65535)] = 14770
+    interface: str = "127.0.0.1"  # multicast goes out of this interface only, TTL 1
+    key_file: Path
+
+    @field_validator("group")
+    @classmethod
+    def _group(cls, v: str) -> str:
+        if not ipaddress.ip_address(v).is_multicast:
+            raise ValueError(f"{v} is not a multicast address")
+        return v
+
+    @field_validator("interface")
+    @classmethod
+    def _iface(cls, v: str) -> str:
+        ipaddress.ip_address(v)
+        return v
+
+
+class LimitsConfig(_Strict):
+    """The hard safety layer after the solver: every setpoint clamped to these."""
+
+    max_speed_mps: Pos = 3.0  # horizontal
+    max_climb_mps: Pos = 1.5
+    max_descent_mps: Pos = 1.0
+    max_yaw_rate_dps: Pos = 45.0
+
+
+class GeofenceConfig(_Strict):
+    """A cylinder around the fleet datum; outside it the vehicle brakes and holds."""
+
+    radius_m: Pos = 300.0
+    min_alt_m: float = 0.5
+    max_alt_m: Pos = 60.0
+
+    @model_validator(mode="after")
+    def _band(self):
+        if self.min_alt_m >= self.max_alt_m:
+            raise ValueError(f"min_alt_m {self.min_alt_m} must be below max_alt_m {self.max_alt_m}")
+        return self
+
+
+class LeaderLost(StrEnum):
+    HOLD = "hold"  # brake to zero velocity and hover
+    FOLLOW_LEADERS_LEADER = "follow_leaders_leader"  # the composed offset to the next one up
+
+
+class FailsafeConfig(_Strict):
+    leader_grace_ticks: Annotated[int, Field(ge=0, le=50)] = 3
+    leader_lost: LeaderLost = LeaderLost.HOLD
+    neighbour_margin_mps: Annotated[float, Field(ge=0)] = 2.0  # radius grows by this per second of age
+    neighbour_drop_s: Pos = 3.0
+    solver_deadline_fraction: Annotated[float, Field(gt=0, le=0.9)] = 0.5  # of Ts
+
+
+class AutonomyConfig(_Strict):
+    """Off by default: a companion never arms or takes off unless told to (SITL)."""
+
+    arm_and_takeoff: bool = False
+    takeoff_alt_m: Annotated[float, Field(gt=0, le=100)] = 3.0
+
+
+class LogConfig(_Strict):
+    dir: Path = Path("flight-logs")
+    level: str = "info"
+
+    @field_validator("level")
+    @classmethod
+    def _level(cls, v: str) -> str:
+        if v.lower() not in ("debug", "info", "warning", "error"):
+            raise ValueError(f"{v!r}: one of debug, info, warning, error")
+        return v.lower()
+
+
+class VehicleConfigModel(_Strict):
+    vehicle_id: Annotated[int, Field(ge=1, le=250)]
+    fleet_file: Path
+    mavlink: MavlinkConfig
+    peers: PeersConfig
+    limits: LimitsConfig = LimitsConfig()
+    geofence: GeofenceConfig = GeofenceConfig()
+    failsafe: FailsafeConfig = FailsafeConfig()
+    autonomy: AutonomyConfig = AutonomyConfig()
+    log: LogConfig = LogConfig()
+
+
+class VehicleConfig:
+    """A loaded vehicle config with its fleet (a Scenario with a datum) and its key."""
+
+    def __init__(self, model: VehicleConfigModel, fleet: Scenario, key: bytes, source: str):
+        self.model = model
+        self.fleet = fleet
+        self.key = key
+        self.source = source
+
+    @property
+    def vehicle_id(self) -> int:
+        return self.model.vehicle_id
+
+
+def _resolve(base: Path, p: Path) -> Path:
+    return p if p.is_absolute() else (base / p)
+
+
+def load_key(path: Path, source: str) -> bytes:
+    """The fleet key: 32 or more random bytes, stored as hex (one line)."""
+    try:
+        text = path.read_text().strip()
+    except OSError as exc:
+        raise ConfigError(f"{source}: peers.key_file: cannot read {path}: {exc.strerror}") from None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise ConfigError(f"{source}: peers.key_file: {path} is not hexadecimal") from None
+    if len(key) < 32:
+        raise ConfigError(f"{source}: peers.key_file: {path} holds {len(key)} bytes, at least 32 are needed")
+    return key
+
+
+def parse_vehicle_config(data: object, source: str, base: Path) -> VehicleConfig:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level")
+    try:
+        model = VehicleConfigModel.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, source)) from None
+    fleet_path = _resolve(base, model.fleet_file)
+    try:
+        fleet = load_scenario(fleet_path)
+    except ScenarioError as exc:
+        raise ConfigError(f"{source}: fleet_file: {exc}") from None
+    if fleet.model.datum is None:
+        raise ConfigError(f"{source}: fleet_file: {fleet_path}: datum: needed in flight (the fleet frame's origin)")
+    if model.vehicle_id not in fleet.vehicles:
+        raise ConfigError(
+            f"{source}: vehicle_id: {model.vehicle_id} is not in the formation of {fleet_path} ({fleet.vehicles})"
+        )
+    key = load_key(_resolve(base, model.peers.key_file), source)
+    model = model.model_copy(
+        update={
+            "fleet_file": fleet_path,
+            "peers": model.peers.model_copy(update={"key_file": _resolve(base, model.peers.key_file)}),
+            "log": model.log.model_copy(update={"dir": _resolve(base, model.log.dir)}),
+        }
+    )
+    return VehicleConfig(model, fleet, key, source)
+
+
+def load_vehicle_config(path: str | Path) -> VehicleConfig:
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    return parse_vehicle_config(data, str(path), path.parent)

@@ -1,0 +1,115 @@
+"""The hard safety layer after the solver, and the failsafe decisions (pure).
+
+Numbers in, numbers out: limits, geofence, how a neighbour's safety radius grows with the
+age of its data, which leader to follow when the configured one is silent.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from .config import GeofenceConfig, LeaderLost, LimitsConfig
+from .formation import VIRTUAL_LEADER, Formation
+from .geometry import offset_to_dbar
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A velocity command in the control law's terms: body forward/left/up (m/s), yaw rate
+    counter-clockwise (rad/s)."""
+
+    forward: float
+    left: float
+    up: float
+    yaw_rate: float
+
+    @classmethod
+    def from_input(cls, u: np.ndarray, ts: float) -> Setpoint:
+        v = np.asarray(u, dtype=float) / ts
+        return cls(float(v[0]), float(v[1]), float(v[2]), float(v[3]))
+
+    @classmethod
+    def zero(cls) -> Setpoint:
+        return cls(0.0, 0.0, 0.0, 0.0)
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.forward, self.left, self.up, self.yaw_rate])
+
+
+def clamp(sp: Setpoint, limits: LimitsConfig) -> tuple[Setpoint, bool]:
+    """Every setpoint inside the configured limits; True when something was cut."""
+    if not all(math.isfinite(x) for x in sp.as_array()):
+        return Setpoint.zero(), True
+    h = math.hypot(sp.forward, sp.left)
+    scale = min(1.0, limits.max_speed_mps / h) if h > 0 else 1.0
+    up = min(max(sp.up, -limits.max_descent_mps), limits.max_climb_mps)
+    wmax = math.radians(limits.max_yaw_rate_dps)
+    yaw = min(max(sp.yaw_rate, -wmax), wmax)
+    out = Setpoint(sp.forward * scale, sp.left * scale, up, yaw)
+    return out, out != sp
+
+
+class FenceState(StrEnum):
+    INSIDE = "inside"
+    OUTSIDE = "outside"
+
+
+def geofence(q: np.ndarray, fence: GeofenceConfig, airborne: bool) -> tuple[FenceState, str]:
+    """The cylinder around the datum: radius, and the altitude band while airborne."""
+    r = math.hypot(q[0], q[1])
+    if r > fence.radius_m:
+        return FenceState.OUTSIDE, f"{r:.1f} m from the datum, fence radius {fence.radius_m} m"
+    if q[2] > fence.max_alt_m:
+        return FenceState.OUTSIDE, f"altitude {q[2]:.1f} m above the fence ceiling {fence.max_alt_m} m"
+    if airborne and q[2] < fence.min_alt_m:
+        return FenceState.OUTSIDE, f"altitude {q[2]:.1f} m below the fence floor {fence.min_alt_m} m"
+    return FenceState.INSIDE, ""
+
+
+def neighbour_radius(base_radius: float, age_s: float, ts: float, margin_mps: float) -> float:
+    """Data one tick old is what the law expects (tau = 1); every second older widens the
+    radius by what the neighbour could have moved meanwhile."""
+    extra_age = max(age_s - ts, 0.0)
+    return base_radius + margin_mps * extra_age
+
+
+@dataclass(frozen=True)
+class LeaderChoice:
+    leader: int | None  # None: nobody to follow, hold
+    d_bar: np.ndarray | None
+    reason: str
+
+
+def choose_leader(
+    formation: Formation, me: int, fresh: set[int], policy: LeaderLost
+) -> LeaderChoice:
+    """The configured leader when fresh (V0 always is); else the policy: hold, or the first
+    fresh leader up the configured chain with the offsets composed along it. Never a vehicle
+    that is not above this one in the configured tree."""
+    chain = formation.chain(me)
+    direct = chain[0]
+    if direct == VIRTUAL_LEADER or direct in fresh:
+        return LeaderChoice(direct, formation.d_bar(me), "")
+    if policy is LeaderLost.HOLD:
+        return LeaderChoice(None, None, f"leader {direct} silent: holding")
+    # Compose the offsets from `me` up to each candidate, in the candidate's heading frame.
+    placed = formation.placement()
+    placed[VIRTUAL_LEADER] = np.zeros(4)
+    for cand in chain[1:]:
+        if cand == VIRTUAL_LEADER or cand in fresh:
+            rel = _offset_between(placed[cand], placed[me])
+            return LeaderChoice(cand, offset_to_dbar(*rel), f"leader {direct} silent: following {cand}")
+    return LeaderChoice(None, None, f"leader {direct} silent and no leader above it: holding")
+
+
+def _offset_between(q_leader: np.ndarray, q_follower: np.ndarray) -> tuple[float, float, float, float]:
+    """The (forward, right, up, heading) offset that places q_follower relative to q_leader."""
+    c, s = math.cos(q_leader[3]), math.sin(q_leader[3])
+    dx, dy = q_follower[0] - q_leader[0], q_follower[1] - q_leader[1]
+    forward = c * dx + s * dy
+    right = s * dx - c * dy
+    return (forward, right, float(q_follower[2] - q_leader[2]), float(q_follower[3] - q_leader[3]))

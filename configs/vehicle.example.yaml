@@ -1,0 +1,44 @@
+# One drone's companion: `companion run --config THIS_FILE`. Every key is here with its
+# default (where it has one); an unknown key or a value out of range refuses to start.
+# Relative paths are relative to this file.
+
+vehicle_id: 1                     # this drone in the formation (= its MAVLink sysid by convention)
+fleet_file: fleet/paper_v5_fleet.yaml   # fleet id, datum, Ts, p, weights, bounds, formation, V0
+
+mavlink:
+  url: udpin:127.0.0.1:14551      # udpin:HOST:PORT | udpout:HOST:PORT | tcp:HOST:PORT | /dev/ttyAMA0,921600
+  sysid: 1                        # the autopilot's sysid; omit to learn it from its first HEARTBEAT
+  stream_hz: 20                   # GLOBAL_POSITION_INT / ATTITUDE rate requested (SET_MESSAGE_INTERVAL)
+  link_timeout_s: 1.0             # no autopilot HEARTBEAT for this long: stop commanding
+
+peers:
+  group: 239.255.77.1             # multicast group (administratively scoped)
+  port: 14770
+  interface: 127.0.0.1            # the interface multicast leaves by (TTL 1); the radio's address in flight
+  key_file: fleet/fleet.key       # hex, >= 32 bytes: HMAC-SHA256 key of every peer packet
+
+limits:                           # the hard layer after the solver: every setpoint clamped to these
+  max_speed_mps: 3.0              # horizontal
+  max_climb_mps: 1.5
+  max_descent_mps: 1.0
+  max_yaw_rate_dps: 45.0
+
+geofence:                         # a cylinder around the datum; outside: brake and hold
+  radius_m: 300
+  min_alt_m: 0.5                  # above the datum, checked only while airborne
+  max_alt_m: 60
+
+failsafe:
+  leader_grace_ticks: 3           # predict a silent leader from its last plan this many ticks
+  leader_lost: hold               # hold | follow_leaders_leader (composed offset; never an unconfigured vehicle)
+  neighbour_margin_mps: 2.0       # a neighbour's safety radius grows by this per second of data age
+  neighbour_drop_s: 3.0           # then it is dropped from the collision set
+  solver_deadline_fraction: 0.5   # of Ts; past it the solve is a fallback
+
+autonomy:
+  arm_and_takeoff: false          # true only in SITL: the companion arms and takes off by itself
+  takeoff_alt_m: 3.0
+
+log:
+  dir: flight-logs                # per-tick flight log (JSON lines) and the service log
+  level: info                     # debug | info | warning | error

@@ -1,0 +1,210 @@
+"""One companion's decision at each tick, pure: numbers in, a decision out.
+
+The service hands it the vehicle's state, the peers' last packets with their ages and
+whether the MAVLink link is alive; it returns the setpoint to send (or none), the packet to
+broadcast and a flight-log record. It decides nothing about sockets or clocks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import VehicleConfig
+from .formation import VIRTUAL_LEADER
+from .geometry import formation_vector, rollout
+from .nmpc import AgentController, Broadcast, Fallback, Neighbour, NmpcResult
+from .safety import FenceState, Setpoint, choose_leader, clamp, geofence, neighbour_radius
+from .state import Health, PeerPacket, VehicleState
+
+
+@dataclass(frozen=True)
+class PeerView:
+    packet: PeerPacket
+    age_s: float  # on the receiver's monotonic clock
+
+
+@dataclass
+class Decision:
+    tick: int
+    setpoint: Setpoint | None  # None: send nothing (not ours to command)
+    packet: PeerPacket
+    record: dict
+    reason: str = ""  # why we hold or don't command, for the log
+    result: NmpcResult | None = None
+
+
+@dataclass
+class _Memory:
+    commanding: bool = False
+    u_applied: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    hold_reason: str = ""
+
+
+def align(packet: PeerPacket, k: int, p: int) -> Broadcast | None:
+    """A peer's packet as if it had been sent at k-1: an older one is rolled forward on its
+    own plan (the grace of a late packet); None when it is newer than k-1."""
+    late = (k - 1) - packet.tick
+    if late < 0:
+        return None
+    plan = np.asarray(packet.plan, dtype=float)
+    if late == 0:
+        return Broadcast(np.asarray(packet.q, dtype=float), plan)
+    held = np.vstack([plan, np.repeat(plan[-1:], late + p, axis=0)])
+    q = rollout(np.asarray(packet.q, dtype=float), held[:late])[-1]
+    return Broadcast(q, held[late : late + p])
+
+
+def body_input(vel_enu: np.ndarray, psi: float, ts: float) -> np.ndarray:
+    """A measured velocity as the law's normalised body input (yaw rate unknown: 0)."""
+    c, s = math.cos(psi), math.sin(psi)
+    fwd = c * vel_enu[0] + s * vel_enu[1]
+    left = -s * vel_enu[0] + c * vel_enu[1]
+    return ts * np.array([fwd, left, vel_enu[2], 0.0])
+
+
+class FormationAgent:
+    def __init__(self, cfg: VehicleConfig, controller: AgentController | None = None):
+        self.cfg = cfg
+        self.fleet = cfg.fleet
+        self.me = cfg.vehicle_id
+        law = self.fleet.controller
+        self.ts = law.ts
+        self.p = law.horizon
+        self.others = [v for v in self.fleet.vehicles if v != self.me]
+        self.controller = controller or AgentController(law, len(self.others), self.fleet.formation.d_bar(self.me))
+        self._mem = _Memory()
+        self._k0: int | None = None  # V0's start tick
+        self.base_radius = law.base_radius()
+
+    # ------------------------------------------------------------------ the virtual leader
+    def reference_start_tick(self, k: int) -> int:
+        at = self.fleet.model.reference.start_at_unix
+        if at is not None:
+            return math.ceil(at / self.ts)
+        if self._k0 is None:
+            self._k0 = k  # no common start time given: V0 starts at this process's first tick
+        return self._k0
+
+    def reference_broadcast(self, k: int) -> Broadcast:
+        """V0's packet as sent at k-1: its configuration then and its inputs from then on."""
+        k0 = self.reference_start_tick(k)
+        q_prev = self.fleet.reference_state(k - 1 - k0)
+        plan = np.array(
+            [self.fleet.reference_input(j - k0) if j >= k0 else np.zeros(4) for j in range(k - 1, k - 1 + self.p)]
+        )
+        return Broadcast(q_prev, plan)
+
+    def reference_q(self, k: int) -> np.ndarray:
+        return self.fleet.reference_state(k - self.reference_start_tick(k))
+
+    # ------------------------------------------------------------------ one tick
+    def tick(self, k: int, own: VehicleState, peers: dict[int, PeerView], link_alive: bool) -> Decision:
+        fs = self.cfg.model.failsafe
+        may_command = link_alive and own.armed and own.airborne and own.guided
+        reason = ""
+        if not link_alive:
+            reason = "MAVLink link silent"
+        elif not own.guided:
+            reason = f"not in the guided mode (custom_mode {own.mode})"
+        elif not (own.armed and own.airborne):
+            reason = "not armed and airborne"
+        if not may_command:
+            return self._idle(k, own, reason)
+        if not self._mem.commanding:
+            # (Re)joining: start from the vehicle's current motion, not an old plan.
+            self.controller.reset()
+            self._mem.u_applied = body_input(own.vel_enu, own.q[3], self.ts)
+            self._mem.commanding = True
+
+        grace = (1 + fs.leader_grace_ticks) * self.ts
+        fresh_leaders = {v for v, pv in peers.items() if pv.age_s <= grace and align(pv.packet, k, self.p)}
+        choice = choose_leader(self.fleet.formation, self.me, fresh_leaders, fs.leader_lost)
+        fence, fence_why = geofence(own.q, self.cfg.model.geofence, own.airborne)
+        if choice.leader is None or fence is FenceState.OUTSIDE:
+            why = choice.reason if choice.leader is None else f"geofence: {fence_why}"
+            return self._hold(k, own, why, Health.GEOFENCE if fence is FenceState.OUTSIDE else Health.HOLDING)
+
+        if choice.leader == VIRTUAL_LEADER:
+            leader_bc = self.reference_broadcast(k)
+        else:
+            leader_bc = align(peers[choice.leader].packet, k, self.p)
+        self.controller.set_d_bar(choice.d_bar)
+        neighbours, ages = [], {}
+        for v in self.others:
+            pv = peers.get(v)
+            if pv is None or pv.age_s > fs.neighbour_drop_s:
+                continue
+            bc = align(pv.packet, k, self.p)
+            if bc is None:
+                continue
+            radius = neighbour_radius(self.base_radius, pv.age_s, self.ts, fs.neighbour_margin_mps)
+            neighbours.append(Neighbour(bc, radius))
+            ages[v] = pv.age_s
+        deadline = fs.solver_deadline_fraction * self.ts
+        result = self.controller.solve(own.q, self._mem.u_applied, leader_bc, neighbours, deadline_s=deadline)
+        sp, cut = clamp(Setpoint.from_input(result.u0, self.ts), self.cfg.model.limits)
+        self._mem.u_applied = sp.as_array() * self.ts
+        health = Health.LINK_OK | Health.COMMANDING
+        if result.fallback is not Fallback.NONE:
+            health |= Health.FALLBACK
+        plan = result.inputs.copy()
+        plan[0] = self._mem.u_applied  # what was actually applied, clamp included
+        packet = self._packet(k, own, plan, health)
+        ql = leader_bc.q if choice.leader != VIRTUAL_LEADER else self.reference_q(k)
+        record = self._record(k, own, sp, result, choice.leader, ql, ages, choice.reason, cut)
+        return Decision(k, sp, packet, record, choice.reason, result)
+
+    def _packet(self, k: int, own: VehicleState, plan: np.ndarray, health: Health) -> PeerPacket:
+        return PeerPacket(
+            fleet_id=self.fleet.model.fleet_id,
+            vehicle_id=self.me,
+            tick=k,
+            sender_time_s=own.time_s,
+            q=np.asarray(own.q, dtype=float),
+            plan=np.asarray(plan, dtype=float),
+            ts_s=self.ts,
+            horizon=self.p,
+            mode=own.mode,
+            health=health,
+        )
+
+    def _idle(self, k: int, own: VehicleState, reason: str) -> Decision:
+        self._mem.commanding = False
+        plan = np.tile(body_input(own.vel_enu, own.q[3], self.ts), (self.p, 1))
+        packet = self._packet(k, own, plan, Health.LINK_OK if reason != "MAVLink link silent" else Health.NONE)
+        record = {"k": k, "t": own.time_s, "q": own.q, "commanding": False, "reason": reason}
+        return Decision(k, None, packet, record, reason)
+
+    def _hold(self, k: int, own: VehicleState, reason: str, flag: Health) -> Decision:
+        """Brake to zero velocity and hover (the autopilot decelerates within its limits)."""
+        self.controller.reset()
+        self._mem.u_applied = np.zeros(4)
+        packet = self._packet(k, own, np.zeros((self.p, 4)), Health.LINK_OK | Health.COMMANDING | flag)
+        record = {"k": k, "t": own.time_s, "q": own.q, "commanding": True, "hold": True, "reason": reason}
+        return Decision(k, Setpoint.zero(), packet, record, reason)
+
+    def _record(self, k, own, sp, result, leader, q_leader, ages, reason, cut) -> dict:
+        d = formation_vector(q_leader, own.q)
+        err = d - self.controller.d_bar
+        return {
+            "k": k,
+            "t": own.time_s,
+            "q": own.q,
+            "commanding": True,
+            "leader": leader,
+            "leader_q": q_leader,
+            "d": d,
+            "d_bar": self.controller.d_bar,
+            "formation_error_m": float(np.linalg.norm(err[:3])),
+            "setpoint": sp.as_array(),
+            "clamped": cut,
+            "solve_ms": result.solve_time_s * 1e3,
+            "iterations": result.iterations,
+            "status": "ok" if result.success else result.fallback.value,
+            "fallback_reason": result.reason,
+            "peer_ages_s": ages,
+            "reason": reason,
+        }

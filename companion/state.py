@@ -18,7 +18,7 @@ class Autopilot(IntEnum):
     PX4 = 12  # MAV_AUTOPILOT_PX4
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: identity, not element-wise, equality
 class VehicleState:
     """What the companion knows of its own vehicle at one instant."""
 
@@ -43,7 +43,7 @@ class Health(IntFlag):
     GEOFENCE = 16
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PeerPacket:
     """One agent's broadcast at tick k: its state then and its plan u_{k..k+p-1|k}.
 

@@ -14,6 +14,37 @@ def main() -> None:
 
 
 @main.command()
+@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False, path_type=Path))
+def run(config_path: Path) -> None:
+    """Fly: one drone's service, from MAVLink in to velocity setpoints out."""
+    import asyncio
+    import logging
+    import signal
+
+    from .config import ConfigError, load_vehicle_config
+
+    try:
+        cfg = load_vehicle_config(config_path)
+    except ConfigError as exc:
+        click.echo(f"companion: configuration refused\n{exc}", err=True)
+        sys.exit(2)
+    logging.basicConfig(
+        level=cfg.model.log.level.upper(),
+        format="%(asctime)s %(levelname)s %(name)s vehicle=" + str(cfg.vehicle_id) + " %(message)s",
+    )
+    from .service import CompanionService
+
+    async def main_async() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await CompanionService(cfg).run(stop)
+
+    asyncio.run(main_async())
+
+
+@main.command()
 @click.argument("scenario", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 @click.option(
     "--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path), help="Report directory."

@@ -92,6 +92,7 @@ class Status:
     # last accepted position target, echoed as POSITION_TARGET_LOCAL_NED
     target_echo: PositionTargetLocal | None = None
     extra: dict = field(default_factory=dict)
+    autopilot: int = 3  # HEARTBEAT.autopilot (MAV_AUTOPILOT): 3 ARDUPILOTMEGA, 12 PX4
 
 
 class Autopilot(Protocol):

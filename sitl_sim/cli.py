@@ -16,6 +16,13 @@ from .fleet_sim import VehicleSpec
 from .runner import LinkPlan, RunConfig, fleet_specs, parse_home, parse_udp, serve_forever
 
 DEFAULT_HOME = "43.6158,13.5189,100,0"  # Ancona, where the paper comes from
+AUTOPILOT_OPTION = click.option(
+    "--autopilot",
+    type=click.Choice(["ardupilot", "px4"]),
+    default="ardupilot",
+    show_default=True,
+    help="what the vehicle flies and speaks as: ArduCopter, or PX4 (modes, OFFBOARD, parameter names)",
+)
 
 
 def _params(items: tuple[str, ...]) -> dict[str, float]:
@@ -81,14 +88,17 @@ def main() -> None:
 @click.option("--signing-key", help="64 hex digits: MAVLink 2 signing")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--duration", type=float, help="stop after this many simulated seconds")
-def vehicle(instance, sysid, home, speedup, outs, host, tcp_port, params, signing_key, seed, duration) -> None:
+@AUTOPILOT_OPTION
+def vehicle(
+    instance, sysid, home, speedup, outs, host, tcp_port, params, signing_key, seed, duration, autopilot
+) -> None:
     """One simulated vehicle."""
     try:
         lat, lon, alt, hdg = parse_home(home)
         udp = tuple(parse_udp(o) for o in outs)
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None
-    spec = VehicleSpec(instance, sysid or max(instance, 1), Home(lat, lon, alt, hdg), _params(params))
+    spec = VehicleSpec(instance, sysid or max(instance, 1), Home(lat, lon, alt, hdg), _params(params), autopilot)
     plan = LinkPlan(host=host, tcp_port=tcp_port, udp_out=udp, signing_key=_key(signing_key))
     sys.exit(serve_forever(RunConfig([spec], [plan], speedup=speedup, seed=seed, duration_s=duration)))
 
@@ -108,7 +118,8 @@ def vehicle(instance, sysid, home, speedup, outs, host, tcp_port, params, signin
 @click.option("--param", "params", multiple=True, help="NAME=VALUE for every vehicle")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--duration", type=float)
-def fleet(count, scenario, home, spacing, speedup, out_base, host, params, seed, duration) -> None:
+@AUTOPILOT_OPTION
+def fleet(count, scenario, home, spacing, speedup, out_base, host, params, seed, duration, autopilot) -> None:
     """N vehicles in one process (instances 1..N, sysid = instance)."""
     if (count is None) == (scenario is None):
         raise click.UsageError("give either --count or --scenario")
@@ -122,7 +133,7 @@ def fleet(count, scenario, home, spacing, speedup, out_base, host, params, seed,
     else:
         specs, instances = fleet_specs(count, base_home, spacing)
     extra = _params(params)
-    specs = [VehicleSpec(s.instance, s.sysid, s.home, extra) for s in specs]
+    specs = [VehicleSpec(s.instance, s.sysid, s.home, extra, autopilot) for s in specs]
     plans = [LinkPlan(host=host, udp_out=((out[0], out[1] + 10 * (i - 1)),) if out else ()) for i in instances]
     sys.exit(serve_forever(RunConfig(specs, plans, speedup=speedup, seed=seed, duration_s=duration)))
 

@@ -21,9 +21,11 @@ import numpy as np
 from .autopilot import Copter, Nav
 from .autopilot_api import Home
 from .parameters import ParamTable
+from .px4 import Px4, Px4Params
 from .sensors import FleetSensors, SensorNoise, euler_from_quat, ned_to_geodetic
 from .types import ControlLimits, FleetTargets, FleetTruth
 
+PERSONALITIES = ("ardupilot", "px4")
 PHYSICS_HZ = 200
 AUTOPILOT_HZ = 50
 TELEMETRY_HZ = 50
@@ -35,6 +37,11 @@ class VehicleSpec:
     sysid: int
     home: Home
     params: dict[str, float] = field(default_factory=dict)
+    personality: str = "ardupilot"  # the autopilot it flies and speaks as: "ardupilot" (Copter) or "px4" (Px4)
+
+    def __post_init__(self) -> None:
+        if self.personality not in PERSONALITIES:
+            raise ValueError(f"vehicle {self.sysid}: autopilot {self.personality!r} is not one of {PERSONALITIES}")
 
 
 @dataclass
@@ -70,6 +77,14 @@ def _geodetic(lat0: np.ndarray, lon0: np.ndarray, alt0: np.ndarray, ned: np.ndar
     return lat, lon, alt0 - ned[:, 2]
 
 
+def _params_of(s: VehicleSpec, speedup: float) -> ParamTable:
+    """The vehicle's parameter table: ArduCopter's names, or PX4's for a px4 vehicle."""
+    boot = {"SIM_SPEEDUP": max(speedup, 0.1), **s.params}
+    if s.personality == "px4":
+        return Px4Params({"MAV_SYS_ID": s.sysid, **boot})
+    return ParamTable({"SYSID_THISMAV": s.sysid, **boot})
+
+
 def _limits_of(copters: list[Copter]) -> ControlLimits:
     """Per-vehicle limits as arrays: the controller broadcasts them over the fleet."""
     each = [c.limits() for c in copters]
@@ -99,11 +114,9 @@ class FleetSim:
         self.t = 0.0
         self.truth = FleetTruth.at_rest(n)
         self.targets = FleetTargets.idle(n)
-        self.params = [
-            ParamTable({"SYSID_THISMAV": s.sysid, "SIM_SPEEDUP": max(speedup, 0.1), **s.params}) for s in specs
-        ]
+        self.params = [_params_of(s, speedup) for s in specs]
         self.copters = [
-            Copter(
+            (Px4 if s.personality == "px4" else Copter)(
                 s.sysid,
                 self.params[i],
                 s.home,

@@ -1,0 +1,233 @@
+"""The per-drone service: wires the MAVLink edge, the peer edge, the agent and the flight log.
+
+One task group owns every task: peer reception, the control loop ticking on the autopilot's
+clock, the setpoint re-sender and (SITL only) arming and takeoff. Leaving the group cancels
+and awaits them all.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+from .agent import Decision, FormationAgent, PeerView
+from .config import VehicleConfig
+from .flight_log import FlightLog
+from .mavlink_link import CommandError, LinkError, MavlinkLink
+from .peers import MulticastPeers, PeerTable
+from .safety import Setpoint
+
+log = logging.getLogger("companion")
+
+RESEND_PERIOD_S = 0.2  # >= 5 Hz between ticks, in autopilot time
+STATE_STALE_S = 0.5  # telemetry older than this (wall) is not flown on
+ARDUPILOT_GUIDED = 4
+
+
+class _Stop(Exception):
+    """Raised inside the task group to end it."""
+
+
+@dataclass
+class _Command:
+    setpoint: Setpoint
+    heading: float  # the heading at its tick: the model holds it over the step
+    tick: int
+    sent_at_ap: float
+
+
+@dataclass
+class ServiceStats:
+    ticks: int = 0
+    commanded_ticks: int = 0
+    skipped_ticks: int = 0  # the loop woke after the next tick was due
+    deadline_misses: int = 0  # tick work finished after the next tick was due
+    fallbacks: int = 0
+    resends: int = 0
+    no_state: int = 0
+    solve_ms: list[float] = field(default_factory=list)
+
+
+class CompanionService:
+    def __init__(self, cfg: VehicleConfig, *, log_name: str | None = None):
+        self.cfg = cfg
+        self.agent = FormationAgent(cfg)
+        self.stats = ServiceStats()
+        self._command: _Command | None = None
+        self._log_path = cfg.model.log.dir / (log_name or f"vehicle{cfg.vehicle_id}.jsonl")
+        self.last_decision: Decision | None = None
+        self.healthy = asyncio.Event()  # set while the control loop keeps its ticks (systemd watchdog)
+
+    async def run(self, stop: asyncio.Event | None = None) -> None:
+        cfg = self.cfg
+        m = cfg.model
+        datum = cfg.fleet.model.datum
+        hz = m.mavlink.stream_hz
+        streams = {33: hz, 30: hz, 2: 4.0, 245: 2.0, 1: 1.0}  # GLOBAL_POSITION_INT, ATTITUDE, SYSTEM_TIME, ...
+        table = PeerTable(cfg.vehicle_id, cfg.fleet.vehicles)
+        stop = stop or asyncio.Event()
+        link = MavlinkLink(
+            m.mavlink.url, m.mavlink.sysid, (datum.lat_deg, datum.lon_deg, datum.alt_amsl_m), streams=streams
+        )
+        peers = MulticastPeers(
+            table,
+            cfg.key,
+            cfg.fleet.model.fleet_id,
+            group=m.peers.group,
+            port=m.peers.port,
+            interface=m.peers.interface,
+        )
+        log.info("starting vehicle=%s url=%s peers=%s:%s iface=%s", cfg.vehicle_id, m.mavlink.url, m.peers.group,
+                 m.peers.port, m.peers.interface)  # fmt: skip
+        with FlightLog(self._log_path) as flight_log:
+            async with link, peers:
+                try:
+                    async with asyncio.TaskGroup() as tg:
+                        tg.create_task(self._receive(peers), name="peers-rx")
+                        tg.create_task(self._control(link, peers, table, flight_log), name="control")
+                        tg.create_task(self._resend(link), name="resend")
+                        if m.autonomy.arm_and_takeoff:
+                            tg.create_task(self._autonomy(link), name="autonomy")
+                        tg.create_task(self._stop_on(stop), name="stop")
+                except* _Stop:
+                    pass
+        log.info("stopped vehicle=%s %s", cfg.vehicle_id, " ".join(f"{k}={v}" for k, v in self._stats_dict().items()))
+
+    async def _stop_on(self, stop: asyncio.Event) -> None:
+        await stop.wait()
+        raise _Stop
+
+    async def _receive(self, peers: MulticastPeers) -> None:
+        # Reception only drives the table (decode, authenticate, accept); the loop reads it.
+        async for _packet in peers:
+            pass
+
+    # ------------------------------------------------------------------ the control loop
+    async def _control(self, link: MavlinkLink, peers: MulticastPeers, table: PeerTable, flight_log: FlightLog):
+        ts = self.agent.ts
+        clock = link.clock
+        while not clock.valid:
+            await asyncio.sleep(0.05)
+        k = math.floor(clock.now() / ts) + 1
+        log.info("clock valid rate=%.3f first tick=%d", clock.rate, k)
+        while True:
+            await clock.sleep_until(k * ts)
+            now_ap = clock.now()
+            if now_ap >= (k + 1) * ts:  # woke late: tick on the current instant, count the gap
+                late = math.floor(now_ap / ts) - k
+                self.stats.skipped_ticks += late
+                k += late
+            await self._tick(k, link, peers, table, flight_log)
+            if clock.now() >= (k + 1) * ts:
+                self.stats.deadline_misses += 1
+            k += 1
+
+    async def _tick(self, k: int, link: MavlinkLink, peers: MulticastPeers, table: PeerTable, flight_log: FlightLog):
+        cfg = self.cfg
+        ts = self.agent.ts
+        self.stats.ticks += 1
+        now_ap = link.clock.now()
+        table.set_own_tick(k, now_ap)
+        state = link.state
+        mono = time.monotonic()
+        alive = link.alive(cfg.model.mavlink.link_timeout_s)
+        if state is None:
+            self.stats.no_state += 1
+            self._command = None
+            return
+        views = {}
+        for v in cfg.fleet.vehicles:
+            pkt, age = table.last(v), table.age(v, mono)
+            if pkt is not None and age is not None:
+                views[v] = PeerView(pkt, age * link.clock.rate)  # ages in autopilot seconds, like Ts
+        # Off the loop thread: the compiled solve releases the GIL, so heartbeats, telemetry
+        # and peer reception go on while it runs (bench/loop.py measures it).
+        decision = await asyncio.to_thread(self.agent.tick, k, state, views, alive)
+        self.last_decision = decision
+        if decision.setpoint is not None:
+            sp = decision.setpoint
+            link.send_velocity(sp.forward, sp.left, sp.up, sp.yaw_rate, float(state.q[3]))
+            self._command = _Command(sp, float(state.q[3]), k, now_ap)
+            self.stats.commanded_ticks += 1
+        else:
+            self._command = None
+        if decision.result is not None:
+            self.stats.solve_ms.append(decision.result.solve_time_s * 1e3)
+            if not decision.result.success:
+                self.stats.fallbacks += 1
+                log.warning("tick=%d fallback=%s reason=%s", k, decision.result.fallback, decision.result.reason)
+        peers.send(decision.packet)
+        record = decision.record
+        record["link_alive"] = alive
+        record["peer_ages_s"] = {str(v): round(pv.age_s, 4) for v, pv in views.items()}
+        if k % max(1, round(1.0 / ts)) == 0:  # counters about once a second
+            record["counters"] = {"peers": dict(peers.counters), "table": dict(table.counters),
+                                  "link": dict(link.counters), "service": self._stats_dict()}  # fmt: skip
+        flight_log.write(record)
+        self.healthy.set()
+
+    def _stats_dict(self) -> dict:
+        s = self.stats
+        return {
+            "ticks": s.ticks,
+            "commanded_ticks": s.commanded_ticks,
+            "skipped_ticks": s.skipped_ticks,
+            "deadline_misses": s.deadline_misses,
+            "fallbacks": s.fallbacks,
+            "resends": s.resends,
+            "no_state": s.no_state,
+        }
+
+    # ------------------------------------------------------------------ between ticks
+    async def _resend(self, link: MavlinkLink) -> None:
+        """Re-send the current setpoint while it is fresh and the vehicle still ours; a stalled
+        loop stops the stream, so the autopilot's own timeout stops a hung companion."""
+        ts = self.agent.ts
+        clock = link.clock
+        while True:
+            if not clock.valid:
+                await asyncio.sleep(0.05)
+                continue
+            await clock.sleep_until(clock.now() + RESEND_PERIOD_S)
+            cmd = self._command
+            state = link.state
+            if cmd is None or state is None:
+                continue
+            fresh = clock.now() - cmd.tick * ts < 1.5 * ts
+            if fresh and state.guided and state.armed and link.alive(self.cfg.model.mavlink.link_timeout_s):
+                sp = cmd.setpoint
+                link.send_velocity(sp.forward, sp.left, sp.up, sp.yaw_rate, cmd.heading)
+                self.stats.resends += 1
+            elif not state.guided:
+                self._command = None  # a pilot took the vehicle: stop now, not at the next tick
+
+    # ------------------------------------------------------------------ SITL convenience
+    async def _autonomy(self, link: MavlinkLink) -> None:
+        """Arm and take off when the config says so (SITL): wait until armable, GUIDED, arm,
+        take off. Retries with a pause; gives up only when the service stops."""
+        alt = self.cfg.model.autonomy.takeoff_alt_m
+        while True:
+            state = link.state
+            if state is not None and state.armed and state.airborne:
+                log.info("autonomy: airborne")
+                return
+            try:
+                if link.sys_status is None or not link.sys_status.prearm_ok:
+                    await asyncio.sleep(0.5)
+                    continue
+                await link.set_mode(ARDUPILOT_GUIDED)
+                if state is None or not state.armed:
+                    await link.arm()
+                await link.takeoff(alt)
+                log.info("autonomy: takeoff to %.1f m accepted", alt)
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(30):
+                        while not (link.state and link.state.airborne):
+                            await asyncio.sleep(0.2)
+            except (LinkError, CommandError) as exc:
+                log.warning("autonomy: %s; retrying", exc)
+                await asyncio.sleep(1.0)

@@ -110,12 +110,20 @@ class CompanionService:
     async def _control(self, link: MavlinkLink, peers: MulticastPeers, table: PeerTable, flight_log: FlightLog):
         ts = self.agent.ts
         clock = link.clock
-        while not clock.valid:
+        # Ticks are k * Ts of GPS time, common to the fleet: wait for it (boot time is not).
+        while not (clock.valid and clock.source == "gps"):
             await asyncio.sleep(0.05)
         k = math.floor(clock.now() / ts) + 1
+        epoch = clock.epoch
         log.info("clock valid rate=%.3f first tick=%d", clock.rate, k)
         while True:
             await clock.sleep_until(k * ts)
+            if clock.epoch != epoch or clock.source != "gps":  # autopilot rebooted or time jumped
+                log.warning("autopilot time base changed: re-syncing ticks")
+                while not (clock.valid and clock.source == "gps"):
+                    await asyncio.sleep(0.05)
+                epoch, k = clock.epoch, math.floor(clock.now() / ts) + 1
+                continue
             now_ap = clock.now()
             if now_ap >= (k + 1) * ts:  # woke late: tick on the current instant, count the gap
                 late = math.floor(now_ap / ts) - k

@@ -45,7 +45,7 @@ counted and ignored; the rest go through a message-type -> handler table:
   GLOBAL_POSITION_INT  position (lat/lon/alt AMSL against the datum) and velocity (NED -> ENU)
   ATTITUDE             heading psi = pi/2 - yaw, wrapped to [-pi, pi], counter-clockwise from east
   SYSTEM_TIME          the AutopilotClock
-  EXTENDED_SYS_STATE   airborne = landed_state in (IN_AIR, TAKEOFF, LANDING)
+  EXTENDED_SYS_STATE   airborne = landed_state in (IN_AIR, LANDING): not during TAKEOFF
                        (until one arrives: relative_alt > 0.5 m)
   SYS_STATUS           link.sys_status (battery, sensor health, pre-arm bit)
   STATUSTEXT           reassembled (MAVLink 2 chunks), kept in link.statustexts, logged
@@ -122,7 +122,9 @@ ARDUPILOT_GUIDED = 4
 PX4_MAIN_OFFBOARD = 6
 MAV_FRAME_LOCAL_NED = 1
 TYPE_MASK_VELOCITY_YAW_RATE = 0x05C7  # ignore position, acceleration and yaw: 1479
-LANDED_AIRBORNE = (2, 3, 4)  # MAV_LANDED_STATE IN_AIR, TAKEOFF, LANDING
+# IN_AIR and LANDING; not TAKEOFF: ArduPilot drops a takeoff that setpoints interrupt, so a
+# companion must not take over before the climb is done.
+LANDED_AIRBORNE = (2, 4)
 SYS_STATUS_PREARM_CHECK = 0x10000000
 ARM_FORCE_MAGIC = 21196
 

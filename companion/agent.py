@@ -14,7 +14,7 @@ import numpy as np
 
 from .config import VehicleConfig
 from .formation import VIRTUAL_LEADER
-from .geometry import formation_vector, rollout
+from .geometry import formation_vector, rollout, step
 from .nmpc import AgentController, Broadcast, Fallback, Neighbour, NmpcResult
 from .safety import FenceState, Setpoint, choose_leader, clamp, geofence, neighbour_radius
 from .state import Health, PeerPacket, VehicleState
@@ -153,7 +153,8 @@ class FormationAgent:
         plan = result.inputs.copy()
         plan[0] = self._mem.u_applied  # what was actually applied, clamp included
         packet = self._packet(k, own, plan, health)
-        ql = leader_bc.q if choice.leader != VIRTUAL_LEADER else self.reference_q(k)
+        # where the leader is now: its k-1 broadcast moved by the input it applied at k-1
+        ql = self.reference_q(k) if choice.leader == VIRTUAL_LEADER else step(leader_bc.q, leader_bc.plan[0])
         record = self._record(k, own, sp, result, choice.leader, ql, ages, choice.reason, cut)
         return Decision(k, sp, packet, record, choice.reason, result)
 

@@ -12,6 +12,7 @@ import contextlib
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 from .agent import Decision, FormationAgent, PeerView
@@ -60,6 +61,7 @@ class CompanionService:
         self._command: _Command | None = None
         self._log_path = cfg.model.log.dir / (log_name or f"vehicle{cfg.vehicle_id}.jsonl")
         self.last_decision: Decision | None = None
+        self._history: dict[int, deque] = {}
         self.healthy = asyncio.Event()  # set while the control loop keeps its ticks (systemd watchdog)
 
     async def run(self, stop: asyncio.Event | None = None) -> None:
@@ -102,9 +104,20 @@ class CompanionService:
         raise _Stop
 
     async def _receive(self, peers: MulticastPeers) -> None:
-        # Reception only drives the table (decode, authenticate, accept); the loop reads it.
-        async for _packet in peers:
-            pass
+        # Keep each peer's last few packets: a peer that ticked a moment before us may have
+        # sent its tick-k packet already, and tick k is solved with what it sent at k-1.
+        async for packet in peers:
+            hist = self._history.setdefault(packet.vehicle_id, deque(maxlen=4))
+            hist.append((packet, time.monotonic()))
+
+    def _peer_views(self, k: int, mono: float, rate: float) -> dict[int, PeerView]:
+        views = {}
+        for v, hist in self._history.items():
+            for packet, received in reversed(hist):
+                if packet.tick <= k - 1:
+                    views[v] = PeerView(packet, (mono - received) * rate)  # ages in autopilot seconds
+                    break
+        return views
 
     # ------------------------------------------------------------------ the control loop
     async def _control(self, link: MavlinkLink, peers: MulticastPeers, table: PeerTable, flight_log: FlightLog):
@@ -147,11 +160,7 @@ class CompanionService:
             self.stats.no_state += 1
             self._command = None
             return
-        views = {}
-        for v in cfg.fleet.vehicles:
-            pkt, age = table.last(v), table.age(v, mono)
-            if pkt is not None and age is not None:
-                views[v] = PeerView(pkt, age * link.clock.rate)  # ages in autopilot seconds, like Ts
+        views = self._peer_views(k, mono, link.clock.rate)
         # Off the loop thread: the compiled solve releases the GIL, so heartbeats, telemetry
         # and peer reception go on while it runs (bench/loop.py measures it).
         decision = await asyncio.to_thread(self.agent.tick, k, state, views, alive)

@@ -20,8 +20,13 @@ __all__ = ["FleetSensors", "SensorNoise", "euler_from_quat", "geodetic_to_ned", 
 
 @dataclass(frozen=True)
 class SensorNoise:
-    gps_sigma_m: float = 0.3  # horizontal, 1 sigma
-    gps_vertical_sigma_m: float = 0.5
+    """GPS error = a part common to every vehicle of the fleet (the atmosphere and the
+    satellites it sees are the same for receivers metres apart) + a small part of each
+    receiver's own. Formation flight sees only the second one; absolute position both."""
+
+    gps_sigma_m: float = 0.3  # common, horizontal, 1 sigma
+    gps_vertical_sigma_m: float = 0.5  # common
+    gps_relative_sigma_m: float = 0.05  # each receiver's own, horizontal and vertical
     gps_tau_s: float = 20.0  # correlation time of the GPS error
     ekf_smoothing_s: float = 5.0  # the EKF's lag on GPS: its output error is smooth, not jittery
     gps_raw_sigma_m: float = 0.15  # extra white noise on raw fixes
@@ -36,10 +41,11 @@ class FleetSensors:
         self.n = n
         self.noise = noise
         self._rng = np.random.default_rng(seed)
-        self._gps_process = self._rng.normal(0.0, 1.0, (n, 3)) * np.array(
-            [noise.gps_sigma_m, noise.gps_sigma_m, noise.gps_vertical_sigma_m]
-        )
-        self.gps_error = self._gps_process.copy()  # what the estimate carries: a smoothed copy
+        self._sig_common = np.array([noise.gps_sigma_m, noise.gps_sigma_m, noise.gps_vertical_sigma_m])
+        self._sig_own = np.full(3, noise.gps_relative_sigma_m)
+        self._common = self._rng.normal(0.0, 1.0, (1, 3)) * self._sig_common
+        self._own = self._rng.normal(0.0, 1.0, (n, 3)) * self._sig_own
+        self.gps_error = self._common + self._own  # what the estimate carries: a smoothed copy
         self.baro_bias = self._rng.normal(0.0, noise.baro_sigma_m, n)
         self.heading_error = self._rng.normal(0.0, noise.heading_sigma_rad, n)
 
@@ -47,28 +53,20 @@ class FleetSensors:
         nz = self.noise
         phi = math.exp(-dt / nz.gps_tau_s)
         q = math.sqrt(1.0 - phi * phi)
-        sig = np.array([nz.gps_sigma_m, nz.gps_sigma_m, nz.gps_vertical_sigma_m])
-        self._gps_process = phi * self._gps_process + q * sig * self._rng.normal(0.0, 1.0, (self.n, 3))
+        self._common = phi * self._common + q * self._sig_common * self._rng.normal(0.0, 1.0, (1, 3))
+        self._own = phi * self._own + q * self._sig_own * self._rng.normal(0.0, 1.0, (self.n, 3))
         # A Gauss-Markov error has no derivative: fed to a position loop it reads as metres per
         # second of velocity noise. The EKF's output follows GPS through a lag instead.
         alpha = min(dt / nz.ekf_smoothing_s, 1.0)
-        self.gps_error += alpha * (self._gps_process - self.gps_error)
+        self.gps_error += alpha * (self._common + self._own - self.gps_error)
         self.heading_error = phi * self.heading_error + q * nz.heading_sigma_rad * self._rng.normal(0.0, 1.0, self.n)
 
     def raw_gps_offsets(self) -> np.ndarray:
         """(N, 3) error of a raw GPS fix taken now: the slow error plus white noise."""
-        return self._gps_process + self._rng.normal(0.0, self.noise.gps_raw_sigma_m, (self.n, 3))
+        return self._common + self._own + self._rng.normal(0.0, self.noise.gps_raw_sigma_m, (self.n, 3))
 
     def baro_noise(self) -> np.ndarray:
         return self.baro_bias + self._rng.normal(0.0, self.noise.baro_sigma_m, self.n)
-
-    def set_gps_sigma(self, sigma_m: np.ndarray | float) -> None:
-        """SIM_GPS_NOISE can change in flight; rescale the process."""
-        old = self.noise.gps_sigma_m
-        self.noise = SensorNoise(**{**self.noise.__dict__, "gps_sigma_m": float(np.max(sigma_m))})
-        if old > 0:
-            self._gps_process[:, :2] *= self.noise.gps_sigma_m / old
-            self.gps_error[:, :2] *= self.noise.gps_sigma_m / old
 
 
 def euler_from_quat(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -151,6 +151,7 @@ class CompanionService:
         cfg = self.cfg
         ts = self.agent.ts
         self.stats.ticks += 1
+        wake = time.monotonic()
         now_ap = link.clock.now()
         table.set_own_tick(k, now_ap)
         state = link.state
@@ -178,7 +179,12 @@ class CompanionService:
                 self.stats.fallbacks += 1
                 log.warning("tick=%d fallback=%s reason=%s", k, decision.result.fallback, decision.result.reason)
         peers.send(decision.packet)
+        sent = time.monotonic()
         record = decision.record
+        record["latency_ms"] = {
+            "tick_to_setpoint": round((sent - wake) * 1e3, 3),
+            "telemetry_to_setpoint": round((sent - (link.position_received or sent)) * 1e3, 3),
+        }
         record["link_alive"] = alive
         record["peer_ages_s"] = {str(v): round(pv.age_s, 4) for v, pv in views.items()}
         if k % max(1, round(1.0 / ts)) == 0:  # counters about once a second

@@ -59,6 +59,7 @@ IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
 CUSTOM_MODE_ENABLED, STABILIZE_ENABLED, GUIDED_ENABLED, MANUAL_INPUT, SAFETY_ARMED = 1, 16, 8, 64, 128
 # SYS_STATUS sensor bits
 GYRO, ACCEL, MAG, BARO, GPS, RC, AHRS, BATTERY, PREARM = 1, 2, 4, 8, 32, 0x10000, 0x200000, 0x2000000, 0x10000000
+GEOFENCE = 0x100000
 
 PREARM_REPORT_S = 30.0  # ArduPilot repeats failing pre-arm checks to the GCS this often
 LAND_SLOW_BELOW_M = 10.0
@@ -119,6 +120,7 @@ class Copter:
         self._echo: PositionTargetLocal | None = None
         self._ground_time = 0.0
         self._rtl_climb_z = 0.0
+        self._rtl_loiter_since: float | None = None
         self._last_status_mode = self.mode
         self._text(INFO, "ArduCopter V4.7.0-sitl (python sitl_sim)")
         self._text(INFO, "Frame: QUAD/X")
@@ -259,7 +261,9 @@ class Copter:
         if self.params["ARMING_CHECK"] == 0:
             return None
         if self.gps_fix() < 3:
-            return "GPS 1: Bad fix"
+            # Modes without position need only the EKF's attitude, which this SITL has ready
+            # when the GPS gets its fix.
+            return "GPS 1: Bad fix" if self.mode in NEEDS_POSITION else "AHRS: waiting for EKF attitude"
         if self.mode in NEEDS_POSITION and not self.position_ok():
             return "Need Position Estimate"
         if self._batt_state:
@@ -511,9 +515,18 @@ class Copter:
             cruise = min(speed, math.sqrt(2 * p["WPNAV_ACCEL"] / 100.0 * dist))
             tg.vel[i] = (*(to_home / max(dist, 1e-6) * cruise), 0.0)
             tg.pos[i] = (home_xy[0], home_xy[1], self._rtl_climb_z)
-            if dist < 0.5:
-                self._rtl_stage = "land"
+            if dist < 2.0:  # close: hold over home, then loiter RTL_LOIT_TIME before descending
+                self._rtl_stage = "loiter"
+                self._rtl_loiter_since = None
                 self._hold_pos = np.array([home_xy[0], home_xy[1], nav.pos[2]])
+        elif self._rtl_stage == "loiter":
+            tg.horizontal[i], tg.vertical[i] = Horizontal.POSITION, Vertical.POSITION
+            tg.pos[i] = (self._hold_pos[0], self._hold_pos[1], self._rtl_climb_z)
+            settled = np.linalg.norm(nav.pos[:2] - self._hold_pos[:2]) < 0.5 and np.linalg.norm(nav.vel[:2]) < 0.2
+            if settled and self._rtl_loiter_since is None:
+                self._rtl_loiter_since = self._t
+            if self._rtl_loiter_since is not None and self._t - self._rtl_loiter_since >= p["RTL_LOIT_TIME"] / 1000:
+                self._rtl_stage = "land"
         else:
             self._fill_land(tg, i, self._hold_pos[:2])
 
@@ -560,7 +573,7 @@ class Copter:
         if self.mode == GUIDED:
             base |= GUIDED_ENABLED
         present = GYRO | ACCEL | MAG | BARO | GPS | RC | AHRS | BATTERY | PREARM
-        health = GYRO | ACCEL | MAG | BARO | RC | BATTERY
+        health = GYRO | ACCEL | MAG | BARO | RC | BATTERY | GEOFENCE  # ArduPilot: fence not breached
         if self.gps_fix() >= 3:
             health |= GPS
         if self.position_ok():

@@ -26,15 +26,25 @@ AUTOPILOT_OPTION = click.option(
 
 
 def _params(items: tuple[str, ...]) -> dict[str, float]:
+    from .parameters import ParamTable
+
     out = {}
+    table = ParamTable()
     for item in items:
         name, sep, value = item.partition("=")
+        name = name.strip().upper()
         try:
-            out[name.strip().upper()] = float(value)
+            number = float(value)
         except ValueError:
             sep = ""
         if not sep:
             raise click.BadParameter(f"{item!r}: want NAME=VALUE", param_hint="--param")
+        if name not in table:
+            raise click.BadParameter(f"{name}: no such parameter", param_hint="--param")
+        if not table.set(name, number):
+            spec = table.spec(name)
+            raise click.BadParameter(f"{name}={value}: outside {spec.minimum}..{spec.maximum}", param_hint="--param")
+        out[name] = number
     return out
 
 

@@ -149,7 +149,7 @@ class FleetSim:
     def _nav_truth(self) -> FleetTruth:
         """The truth with position and velocity replaced by the estimate the autopilot flies on."""
         est = dataclasses.replace(self.truth)
-        est.pos = self.truth.pos + self.sensors.gps_error
+        est.pos = self.truth.pos + self.sensors.nav_error
         return est
 
     def step_chunk(self, seconds: float) -> None:
@@ -176,7 +176,7 @@ class FleetSim:
     def _update_autopilots(self) -> None:
         _, _, yaw = euler_from_quat(self.truth.quat)
         yaw = yaw + self.sensors.heading_error
-        pos = self.truth.pos + self.sensors.gps_error
+        pos = self.truth.pos + self.sensors.nav_error
         thr = self.motor_cmd.mean(axis=1)
         for i, c in enumerate(self.copters):
             nav = Nav(
@@ -198,7 +198,7 @@ class FleetSim:
     # ------------------------------------------------------------------ views
     def views(self) -> list[VehicleView]:
         """Every vehicle's state now, computed for the whole fleet at once."""
-        est = self.truth.pos + self.sensors.gps_error
+        est = self.truth.pos + self.sensors.nav_error
         lat0 = np.array([s.home.lat_deg for s in self.specs])
         lon0 = np.array([s.home.lon_deg for s in self.specs])
         alt0 = np.array([s.home.alt_amsl_m for s in self.specs])

@@ -13,6 +13,8 @@ dialect), invalid (anything else pymavlink refuses). Good frames count as parsed
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
 import struct
 from collections import Counter
@@ -40,6 +42,29 @@ def _allow_unsigned(_mav: mavlink2.MAVLink, msg_id: int) -> bool:
     return msg_id in UNSIGNED_ALLOWED
 
 
+class _SignatureFirst(mavlink2.MAVLink):
+    """pymavlink records a frame's timestamp before it checks the signature, so one forged
+    frame with a future timestamp locks the real sender out. Check the signature first, as
+    the MAVLink C library (and ArduPilot) does."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        signing = self.signing
+        digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        key = (msgbuf[-13], srcSystem, srcComponent)
+        last = signing.stream_timestamps.get(key)
+        if last is not None and timestamp <= last:
+            return False  # a replay
+        if last is None and timestamp + 6000 * 1000 < signing.timestamp:
+            return False  # a new stream more than a minute behind
+        signing.stream_timestamps[key] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
+
+
 class LinkCodec:
     """Encoder and decoder of one link (one TCP connection or one UDP target)."""
 
@@ -54,7 +79,7 @@ class LinkCodec:
         signing_unix_s: float = 0.0,
         stream_timestamps: dict[tuple[int, int, int], int] | None = None,
     ) -> None:
-        self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._mav = _SignatureFirst(None, srcSystem=sysid, srcComponent=compid)
         # Robust parsing hands bad frames back as BAD_DATA with a reason instead of raising,
         # so one bad frame never costs the good frames after it in the same buffer.
         self._mav.robust_parsing = True

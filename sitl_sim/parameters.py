@@ -47,6 +47,7 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("LAND_SPEED_HIGH", 0, 0, 500, INT16, "cm/s descent above 10 m, 0 = WPNAV_SPEED_DN"),
     ParamSpec("RTL_ALT", 1500, 200, 300000, INT32, "cm"),
     ParamSpec("RTL_SPEED", 0, 0, 2000, INT16, "cm/s, 0 = WPNAV_SPEED"),
+    ParamSpec("RTL_LOIT_TIME", 5000, 0, 60000, INT32, "ms loitering over home before the final descent"),
     ParamSpec("DISARM_DELAY", 10, 0, 127, INT8, "s on the ground before auto-disarm"),
     ParamSpec("ARMING_CHECK", 1, 0, 1048575, INT32, "0 disables pre-arm checks"),
     ParamSpec("SR0_EXT_STAT", 0, 0, 50, INT16, "Hz, stream group EXTENDED_STATUS"),

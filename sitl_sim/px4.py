@@ -197,6 +197,7 @@ ARDUPILOT_VIEW: dict[str, Callable[[ParamTable], float]] = {
     "LAND_SPEED_HIGH": lambda p: p["MPC_Z_V_AUTO_DN"] * 100.0,
     "RTL_ALT": lambda p: p["RTL_RETURN_ALT"] * 100.0,
     "RTL_SPEED": lambda p: 0.0,  # 0 = WPNAV_SPEED
+    "RTL_LOIT_TIME": lambda p: 0.0,  # PX4 descends once over home (its own loiter is not modelled)
     "GUID_TIMEOUT": lambda p: math.inf,  # OFFBOARD keeps the last setpoint until COM_OF_LOSS_T acts
     "BATT_CAPACITY": lambda p: max(p["BAT1_CAPACITY"], 1.0),
     "BATT_LOW_VOLT": lambda p: _volts_at(p, p["BAT_LOW_THR"]),

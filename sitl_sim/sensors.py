@@ -61,6 +61,14 @@ class FleetSensors:
         self.gps_error += alpha * (self._common + self._own - self.gps_error)
         self.heading_error = phi * self.heading_error + q * nz.heading_sigma_rad * self._rng.normal(0.0, 1.0, self.n)
 
+    @property
+    def nav_error(self) -> np.ndarray:
+        """(N, 3) error of the navigation estimate: GPS horizontally, the barometer's bias
+        vertically (ArduPilot's EKF takes height from the baro: steady to centimetres)."""
+        out = self.gps_error.copy()
+        out[:, 2] = self.baro_bias
+        return out
+
     def raw_gps_offsets(self) -> np.ndarray:
         """(N, 3) error of a raw GPS fix taken now: the slow error plus white noise."""
         return self._common + self._own + self._rng.normal(0.0, self.noise.gps_raw_sigma_m, (self.n, 3))

@@ -27,6 +27,7 @@ from .types import ControlLimits, FleetTargets, FleetTruth
 
 PERSONALITIES = ("ardupilot", "px4")
 PHYSICS_HZ = 200
+CONTROL_HZ = 100  # the cascaded controller (rate loop and mixer included); motors hold between updates
 AUTOPILOT_HZ = 50
 TELEMETRY_HZ = 50
 
@@ -158,6 +159,7 @@ class FleetSim:
 
         dt = 1.0 / PHYSICS_HZ
         per_ap = PHYSICS_HZ // AUTOPILOT_HZ
+        per_ctl = PHYSICS_HZ // CONTROL_HZ
         steps = max(1, int(round(seconds * PHYSICS_HZ)))
         limits = _limits_of(self.copters)
         for s in range(steps):
@@ -165,8 +167,8 @@ class FleetSim:
                 self._update_autopilots()
                 limits = _limits_of(self.copters)
             wind = self._wind_now()
-            nav = self._nav_truth()
-            self.motor_cmd = self.controller.update(nav, self.targets, limits, dt)
+            if (self.stats["physics_steps"] + s) % per_ctl == 0:
+                self.motor_cmd = self.controller.update(self._nav_truth(), self.targets, limits, dt * per_ctl)
             physics_step(self.truth, self.motor_cmd, dt, self.quad, wind)
             self.t += dt
         self.stats["physics_steps"] += steps

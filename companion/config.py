@@ -12,10 +12,9 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .scenario import Scenario, ScenarioError, format_validation_error, load_scenario
+from .scenario import Scenario, ScenarioError, format_validation_error, load_scenario, read_yaml
 
 Pos = Annotated[float, Field(gt=0)]
 
@@ -198,10 +197,4 @@ def parse_vehicle_config(data: object, source: str, base: Path) -> VehicleConfig
 
 def load_vehicle_config(path: str | Path) -> VehicleConfig:
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
-    return parse_vehicle_config(data, str(path), path.parent)
+    return parse_vehicle_config(read_yaml(path, ConfigError), str(path), path.parent)

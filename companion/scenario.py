@@ -233,12 +233,16 @@ def parse_scenario(data: object, source: str = "<scenario>") -> Scenario:
     return Scenario(model, source)
 
 
+def read_yaml(path: Path, error: type[ValueError]) -> object:
+    """A YAML file's content; an unreadable or malformed file raises `error` naming it."""
+    try:
+        return yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise error(f"{path}: cannot read: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise error(f"{path}: not valid YAML: {exc}") from None
+
+
 def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        raise ScenarioError(f"{path}: not valid YAML: {exc}") from None
-    return parse_scenario(data, str(path))
+    return parse_scenario(read_yaml(path, ScenarioError), str(path))

@@ -113,7 +113,7 @@ def vehicle(
     sys.exit(serve_forever(RunConfig([spec], [plan], speedup=speedup, seed=seed, duration_s=duration)))
 
 
-@main.command()
+@main.group(invoke_without_command=True)
 @click.option("--count", "-n", type=click.IntRange(1, 200), help="N vehicles in a row (or --scenario)")
 @click.option(
     "--scenario",
@@ -128,9 +128,19 @@ def vehicle(
 @click.option("--param", "params", multiple=True, help="NAME=VALUE for every vehicle")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--duration", type=float)
+@click.option(
+    "--truth-log",
+    type=click.Path(dir_okay=False),
+    help="write every vehicle's ground truth here (CSV, 10 Hz of sim time, fleet frame of --home)",
+)
 @AUTOPILOT_OPTION
-def fleet(count, scenario, home, spacing, speedup, out_base, host, params, seed, duration, autopilot) -> None:
-    """N vehicles in one process (instances 1..N, sysid = instance)."""
+@click.pass_context
+def fleet(
+    ctx, count, scenario, home, spacing, speedup, out_base, host, params, seed, duration, truth_log, autopilot
+) -> None:
+    """N vehicles in one process (instances 1..N, sysid = instance); `fleet run` flies a whole mission."""
+    if ctx.invoked_subcommand is not None:
+        return
     if (count is None) == (scenario is None):
         raise click.UsageError("give either --count or --scenario")
     try:
@@ -145,7 +155,55 @@ def fleet(count, scenario, home, spacing, speedup, out_base, host, params, seed,
     extra = _params(params)
     specs = [VehicleSpec(s.instance, s.sysid, s.home, extra, autopilot) for s in specs]
     plans = [LinkPlan(host=host, udp_out=((out[0], out[1] + 10 * (i - 1)),) if out else ()) for i in instances]
-    sys.exit(serve_forever(RunConfig(specs, plans, speedup=speedup, seed=seed, duration_s=duration)))
+    extra_cfg = {}
+    if truth_log:
+        from .truth_log import TruthLog
+
+        extra_cfg["truth_log"] = TruthLog(truth_log, base_home[:3], [s.sysid for s in specs])
+    sys.exit(serve_forever(RunConfig(specs, plans, speedup=speedup, seed=seed, duration_s=duration, extra=extra_cfg)))
+
+
+@fleet.command("run")
+@click.argument("scenario_file", metavar="SCENARIO", type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="run directory")
+@click.option("--speedup", type=float, default=1.0, show_default=True)
+@click.option("--base-port", type=click.IntRange(1024, 65535), default=14900, show_default=True,
+              help="UDP port base: vehicle I pushes MAVLink to its companion on PORT + 10 * (I - 1)")  # fmt: skip
+@click.option("--peer-port", type=click.IntRange(1024, 65535), default=14770, show_default=True,
+              help="the companions' multicast port")  # fmt: skip
+@click.option("--datum", default="43.6158,13.5189,100", show_default=True,
+              help="LAT,LON,ALT of the fleet frame (when the scenario has none)")  # fmt: skip
+@click.option("--lead", type=float, default=10.0, show_default=True, help="s of sim time from takeoff to V0's start")
+@click.option("--margin", type=float, default=3.0, show_default=True, help="s of sim time flown after the last step")
+@click.option("--no-figures", is_flag=True, help="skip the PNG figures")
+@click.option("--no-live", is_flag=True, help="no live status table")
+def fleet_run(scenario_file, out_dir, speedup, base_port, peer_port, datum, lead, margin, no_figures, no_live) -> None:
+    """Fly SCENARIO with the SITL fleet and one `companion` process per vehicle; report into --out."""
+    from pathlib import Path
+
+    from .launcher import LaunchError, LaunchOptions, launch
+
+    try:
+        lat, lon, alt = (float(x) for x in datum.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{datum!r}: want LAT,LON,ALT", param_hint="--datum") from None
+    opts = LaunchOptions(
+        scenario=Path(scenario_file),
+        out_dir=Path(out_dir),
+        speedup=speedup,
+        base_port=base_port,
+        peer_port=peer_port,
+        datum=(lat, lon, alt),
+        lead_s=lead,
+        margin_s=margin,
+        figures=not no_figures,
+        live=not no_live,
+    )
+    try:
+        sys.exit(launch(opts))
+    except LaunchError as exc:
+        click.echo(f"sitl-sim fleet run: {exc}", err=True)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

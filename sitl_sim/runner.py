@@ -88,14 +88,22 @@ async def run(cfg: RunConfig, stop: asyncio.Event | None = None, ready: asyncio.
         if ready:
             ready.set()
 
+        truth_log = cfg.extra.get("truth_log")  # a sitl_sim.truth_log.TruthLog, or None
+
         def on_tick(t: float) -> None:
             views = sim.views()
             for i, link in enumerate(links):
                 link.tick(t, sim.copters[i].status(), telemetry_of(views[i]))
+            if truth_log is not None:
+                truth_log.tick(t, views, epoch)
             if cfg.duration_s is not None and t >= cfg.duration_s:
                 stop.set()
 
-        await sim.run(on_tick, stop)
+        try:
+            await sim.run(on_tick, stop)
+        finally:
+            if truth_log is not None:
+                truth_log.close()
     return sim
 
 

@@ -1,0 +1,529 @@
+"""`sitl-sim fleet run`: a whole SITL mission, from an empty directory to a report.
+
+The launcher is the ground station. It writes the run directory (fleet file, key, one
+companion config per vehicle), starts the SITL fleet process, and over MAVLink (its own
+link per vehicle on the SITL's TCP port 5760 + 10 * I, as sysid 255 / compid 190) waits until
+every vehicle is armable, switches it to GUIDED, arms it and takes it off. It then fixes V0's
+start time on the SITL's GPS clock, writes it into the fleet file, and only then starts one
+`companion run` process per vehicle (separate processes, like separate drones). After
+start + steps * Ts (+ a margin) it lands every vehicle, waits for disarm, stops every process
+it started and builds the report (companion.flight_report).
+
+Every child runs in its own session and gets SIGTERM when the launcher dies (PDEATHSIG); on
+success, failure or Ctrl-C the launcher stops each one: SIGTERM, a wait, SIGKILL of its group.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import json
+import math
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+ARDUPILOT_GUIDED = 4
+ARDUPILOT_LAND = 9
+GCS_SYSID = 255
+GCS_COMPID = 190
+MIN_TAKEOFF_M = 1.5
+MODE_NAMES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND", 17: "BRAKE"}
+GCS_STREAMS = {33: 10.0, 30: 5.0, 1: 2.0, 2: 2.0, 245: 2.0}  # GPI, ATTITUDE, SYS_STATUS, SYSTEM_TIME, EXT_SYS_STATE
+
+
+class LaunchError(RuntimeError):
+    """The mission could not be flown; the message says where it stopped."""
+
+
+@dataclass
+class LaunchOptions:
+    scenario: Path
+    out_dir: Path
+    speedup: float = 1.0
+    base_port: int = 14900
+    peer_port: int = 14770
+    peer_group: str = "239.255.77.1"
+    datum: tuple[float, float, float] = (43.6158, 13.5189, 100.0)
+    lead_s: float = 10.0  # sim s from "all airborne" to V0's start
+    margin_s: float = 3.0  # sim s flown after the last step
+    figures: bool = True
+    live: bool = True
+    boot_timeout_s: float = 120.0  # sim s for every vehicle to become armable
+    takeoff_timeout_s: float = 60.0  # sim s
+    land_timeout_s: float = 90.0  # sim s from LAND to disarmed
+
+
+@dataclass
+class RunPlan:
+    out_dir: Path
+    fleet_file: Path
+    key_file: Path
+    logs: Path
+    truth_csv: Path
+    vehicles: list[int]
+    configs: dict[int, Path]
+    fleet_data: dict
+    ts: float
+    steps: int
+    takeoff_alt: dict[int, float]
+    datum: tuple[float, float, float]
+
+
+@dataclass
+class RunInfo:
+    """What the flight did, for the report."""
+
+    started_wall: float = field(default_factory=time.time)
+    start_at_unix: float | None = None
+    end_at_unix: float | None = None
+    k0: int | None = None
+    airborne_wall: float | None = None
+    flight_wall_s: float | None = None
+    total_wall_s: float | None = None
+    landed: bool = False
+    errors: list[str] = field(default_factory=list)
+    events: list[tuple[float, str]] = field(default_factory=list)
+
+    def event(self, text: str) -> None:
+        self.events.append((round(time.time() - self.started_wall, 3), text))
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items()}
+
+
+def _bin(name: str) -> list[str]:
+    """The console script next to this interpreter (the virtualenv's), else on PATH."""
+    here = Path(sys.executable).parent / name
+    if here.exists():
+        return [str(here)]
+    found = shutil.which(name)
+    if found:
+        return [found]
+    module = {"sitl-sim": "sitl_sim.cli", "companion": "companion.cli"}[name]
+    return [sys.executable, "-c", f"import sys; from {module} import main; sys.argv[0] = {name!r}; main()"]
+
+
+# ---------------------------------------------------------------------------------- files
+def prepare(opts: LaunchOptions) -> RunPlan:
+    """Write the run directory: fleet file (no start time yet), key, companion configs."""
+    from companion.scenario import ScenarioError, load_scenario, parse_scenario
+
+    try:
+        sc = load_scenario(opts.scenario)
+    except ScenarioError as exc:
+        raise LaunchError(f"scenario refused: {exc}") from None
+    out = opts.out_dir.resolve()
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    for old in [*logs.glob("*.jsonl"), *logs.glob("*.log"), out / "truth.csv"]:
+        old.unlink(missing_ok=True)  # flight logs append: a reused directory starts clean
+    data = yaml.safe_load(opts.scenario.read_text())
+    if data.get("datum") is None:
+        lat, lon, alt = opts.datum
+        data["datum"] = {"lat_deg": lat, "lon_deg": lon, "alt_amsl_m": alt}
+    data.setdefault("fleet_id", sc.model.fleet_id)
+    data.setdefault("reference", {})
+    data["reference"].pop("start_at_unix", None)
+    fleet_file = out / "fleet.yaml"
+    _write_yaml(fleet_file, data)
+    try:
+        sc = parse_scenario(data, str(fleet_file))
+    except ScenarioError as exc:
+        raise LaunchError(f"fleet file refused: {exc}") from None
+    key_file = out / "fleet.key"
+    key_file.write_text(secrets.token_hex(32) + "\n")
+    key_file.chmod(0o600)
+    d = sc.model.datum
+    assert d is not None
+    configs = {}
+    for v in sc.vehicles:
+        port = opts.base_port + 10 * (v - 1)
+        if not 1024 <= port <= 65535:
+            raise LaunchError(f"vehicle {v}: UDP port {port} out of range (--base-port {opts.base_port})")
+        cfg = {
+            "vehicle_id": v,
+            "fleet_file": str(fleet_file),
+            "mavlink": {"url": f"udpin:127.0.0.1:{port}", "sysid": v},
+            "peers": {
+                "group": opts.peer_group,
+                "port": opts.peer_port,
+                "interface": "127.0.0.1",
+                "key_file": str(key_file),
+            },  # fmt: skip
+            "autonomy": {"arm_and_takeoff": False},  # the launcher is the ground station
+            "log": {"dir": str(logs), "level": "info"},
+        }
+        configs[v] = out / f"vehicle{v}.yaml"
+        _write_yaml(configs[v], cfg)
+    starts = {s.id: s.z for s in sc.model.start}
+    return RunPlan(
+        out_dir=out,
+        fleet_file=fleet_file,
+        key_file=key_file,
+        logs=logs,
+        truth_csv=out / "truth.csv",
+        vehicles=list(sc.vehicles),
+        configs=configs,
+        fleet_data=data,
+        ts=sc.model.ts_s,
+        steps=sc.model.steps,
+        takeoff_alt={v: max(starts[v], MIN_TAKEOFF_M) for v in sc.vehicles},
+        datum=(d.lat_deg, d.lon_deg, d.alt_amsl_m),
+    )
+
+
+def _write_yaml(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(yaml.safe_dump(data, sort_keys=False))
+    os.replace(tmp, path)
+
+
+def prebuild_solvers(plan: RunPlan) -> None:
+    """Build (or load from the cache) every vehicle's compiled solver before the flight, so a
+    companion process starts in a moment instead of compiling while V0's clock runs."""
+    from companion.agent import FormationAgent
+    from companion.config import load_vehicle_config
+
+    for path in plan.configs.values():
+        FormationAgent(load_vehicle_config(path))
+
+
+# ---------------------------------------------------------------------------------- processes
+def _pdeathsig() -> None:  # in the child, before exec
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+class Processes:
+    """Children started by the launcher, each in its own session, stopped in reverse order."""
+
+    def __init__(self) -> None:
+        self.procs: list[tuple[str, subprocess.Popen, object]] = []
+
+    def start(self, name: str, argv: list[str], log_path: Path) -> subprocess.Popen:
+        fh = open(log_path, "ab")  # noqa: SIM115  (closed in stop)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1")
+        proc = subprocess.Popen(
+            argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+            preexec_fn=_pdeathsig, env=env,
+        )  # fmt: skip
+        self.procs.append((name, proc, fh))
+        return proc
+
+    def dead(self) -> list[tuple[str, int]]:
+        return [(n, p.returncode) for n, p, _ in self.procs if p.poll() is not None]
+
+    def stop(self, names: set[str] | None = None, grace_s: float = 5.0) -> None:
+        """SIGTERM, wait up to grace_s, then SIGKILL of each process group."""
+        chosen = [(n, p, fh) for n, p, fh in reversed(self.procs) if names is None or n in names]
+        for _, p, _ in chosen:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for _, p, _ in chosen:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        for n, p, fh in chosen:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p.pid, signal.SIGKILL)  # the group too: anything it forked
+            if p.poll() is None:
+                p.wait(timeout=5.0)
+            fh.close()
+            self.procs.remove((n, p, fh))
+
+
+# ---------------------------------------------------------------------------------- live status
+class LogTail:
+    """The newest record of a growing flight log, read incrementally."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._pos = 0
+        self._buf = b""
+        self.last: dict | None = None
+        self.last_counters: dict | None = None
+
+    def poll(self) -> dict | None:
+        try:
+            with open(self.path, "rb") as fh:
+                fh.seek(self._pos)
+                chunk = fh.read()
+        except OSError:
+            return self.last
+        self._pos += len(chunk)
+        self._buf += chunk
+        *lines, self._buf = self._buf.split(b"\n")
+        for line in lines:
+            with contextlib.suppress(ValueError):
+                rec = json.loads(line)
+                self.last = rec
+                if "counters" in rec:
+                    self.last_counters = rec
+        return self.last
+
+
+def status_table(plan: RunPlan, links: dict, tails: dict[int, LogTail], phase: str):
+    from rich.table import Table
+
+    table = Table(title=f"fleet run: {phase}", expand=False)
+    for col in ("vehicle", "armed", "mode", "alt m", "cmd", "form err m", "peer ages s", "solve ms", "status"):
+        table.add_column(col)
+    for v in plan.vehicles:
+        link = links.get(v)
+        st = link.state if link is not None else None
+        rec = tails[v].poll() if v in tails else None
+        rec = rec or {}
+        ages = rec.get("peer_ages_s") or {}
+        err = rec.get("formation_error_m")
+        solve = rec.get("solve_ms")
+        table.add_row(
+            str(v),
+            "-" if st is None else ("yes" if st.armed else "no"),
+            "-" if st is None else MODE_NAMES.get(st.mode, str(st.mode)),
+            "-" if st is None else f"{st.q[2]:.2f}",
+            "-" if not rec else ("yes" if rec.get("commanding") else "no"),
+            "-" if err is None else f"{err:.3f}",
+            " ".join(f"{p}:{a:.2f}" for p, a in sorted(ages.items())) or "-",
+            "-" if solve is None else f"{solve:.1f}",
+            str(rec.get("status") or rec.get("reason") or "-")[:16],
+        )
+    return table
+
+
+# ---------------------------------------------------------------------------------- the flight
+async def _wait_ready(path: Path, proc: subprocess.Popen, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise LaunchError(f"the SITL exited with {proc.returncode} before it was ready (see {path})")
+        with contextlib.suppress(OSError):
+            if "SITL READY" in path.read_text(errors="replace"):
+                return
+        await asyncio.sleep(0.1)
+    raise LaunchError(f"the SITL was not ready within {timeout:.0f} s (see {path})")
+
+
+async def _wait_for(cond, clock, sim_s: float, what: str, procs: Processes) -> None:
+    """Poll cond() until true, or sim_s of the vehicle's time (wall when it has none) pass."""
+    t_wall = time.monotonic()
+    t_ap = clock.now() if clock.valid else None
+    while not cond():
+        dead = procs.dead()
+        if dead:
+            raise LaunchError(f"{what}: process exited: {dead}")
+        waited = (clock.now() - t_ap) if (t_ap is not None and clock.valid) else (time.monotonic() - t_wall)
+        if waited > sim_s:
+            raise LaunchError(f"{what}: not within {sim_s:.0f} s")
+        if t_ap is None and clock.valid:
+            t_ap = clock.now()
+        await asyncio.sleep(0.1)
+
+
+async def _takeoff(v: int, link, alt: float, opts: LaunchOptions, procs: Processes, info: RunInfo) -> None:
+    from companion.mavlink_link import CommandError, LinkError
+
+    await _wait_for(lambda: link.sys_status is not None and link.sys_status.prearm_ok and link.state is not None,
+                    link.clock, opts.boot_timeout_s, f"vehicle {v} armable", procs)  # fmt: skip
+    info.event(f"vehicle {v} armable")
+    for attempt in range(5):
+        try:
+            await link.set_mode(ARDUPILOT_GUIDED)
+            if not (link.state and link.state.armed):
+                await link.arm()
+            await link.takeoff(alt)
+            break
+        except (LinkError, CommandError) as exc:
+            if attempt == 4:
+                raise LaunchError(f"vehicle {v}: GUIDED/arm/takeoff refused: {exc}") from None
+            await asyncio.sleep(1.0)
+    info.event(f"vehicle {v} takeoff to {alt:.1f} m accepted")
+    await _wait_for(lambda: link.state is not None and link.state.airborne and link.state.q[2] >= alt - 0.25,
+                    link.clock, opts.takeoff_timeout_s, f"vehicle {v} at {alt:.1f} m", procs)  # fmt: skip
+    info.event(f"vehicle {v} at {link.state.q[2]:.2f} m")
+
+
+async def _land(v: int, link, opts: LaunchOptions, procs: Processes, info: RunInfo) -> None:
+    from companion.mavlink_link import CommandError, LinkError
+
+    for attempt in range(5):
+        try:
+            await link.set_mode(ARDUPILOT_LAND)
+            break
+        except (LinkError, CommandError) as exc:
+            if attempt == 4:
+                raise LaunchError(f"vehicle {v}: LAND refused: {exc}") from None
+            await asyncio.sleep(0.5)
+    info.event(f"vehicle {v} LAND")
+    await _wait_for(lambda: link.state is not None and not link.state.armed, link.clock, opts.land_timeout_s,
+                    f"vehicle {v} disarmed", procs)  # fmt: skip
+    info.event(f"vehicle {v} disarmed")
+
+
+async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInfo) -> None:
+    from rich.console import Console
+    from rich.live import Live
+
+    from companion.mavlink_link import MavlinkLink
+
+    sitl_log = plan.logs / "sitl.log"
+    home = ",".join(f"{x:.9g}" for x in plan.datum) + ",0"
+    argv = _bin("sitl-sim") + [
+        "fleet", "--scenario", str(plan.fleet_file), "--home", home, "--speedup", f"{opts.speedup:g}",
+        "--out-base", f"udp:127.0.0.1:{opts.base_port}", "--truth-log", str(plan.truth_csv),
+    ]  # fmt: skip
+    build = asyncio.create_task(asyncio.to_thread(prebuild_solvers, plan))
+    sitl = procs.start("sitl", argv, sitl_log)
+    info.event("SITL started")
+    await _wait_ready(sitl_log, sitl, 60.0)
+    info.event("SITL ready")
+    tails = {v: LogTail(plan.logs / f"vehicle{v}.jsonl") for v in plan.vehicles}
+    phase = ["boot"]
+    console = Console(stderr=True)
+    async with contextlib.AsyncExitStack() as stack:
+        links: dict[int, MavlinkLink] = {}
+        for v in plan.vehicles:
+            link = MavlinkLink(f"tcp:127.0.0.1:{5760 + 10 * v}", v, plan.datum, own_sysid=GCS_SYSID,
+                               compid=GCS_COMPID, streams=GCS_STREAMS)  # fmt: skip
+            links[v] = await stack.enter_async_context(link)
+        live = (
+            stack.enter_context(
+                Live(
+                    status_table(plan, links, tails, phase[0]),
+                    console=console,
+                    refresh_per_second=2,
+                    auto_refresh=False,
+                    transient=False,
+                )  # fmt: skip
+            )
+            if opts.live
+            else None
+        )
+
+        async def refresh() -> None:
+            while True:
+                if live is not None:
+                    live.update(status_table(plan, links, tails, phase[0]), refresh=True)
+                await asyncio.sleep(0.5)
+
+        ticker = asyncio.create_task(refresh())
+        try:
+            phase[0] = "arming and takeoff"
+            await asyncio.gather(
+                *(_takeoff(v, links[v], plan.takeoff_alt[v], opts, procs, info) for v in plan.vehicles)
+            )
+            info.airborne_wall = time.time()
+            await build  # the solvers are in the cache before any companion starts
+            clock = links[plan.vehicles[0]].clock
+            await _wait_for(lambda: clock.valid and clock.source == "gps", clock, 30.0, "GPS time", procs)
+            k0 = math.ceil((clock.now() + opts.lead_s) / plan.ts)
+            info.k0 = k0
+            info.start_at_unix = k0 * plan.ts
+            info.end_at_unix = (k0 + plan.steps) * plan.ts
+            plan.fleet_data["reference"]["start_at_unix"] = info.start_at_unix
+            _write_yaml(plan.fleet_file, plan.fleet_data)
+            info.event(f"V0 starts at GPS {info.start_at_unix:.3f} (tick {k0})")
+            for v in plan.vehicles:
+                procs.start(f"companion{v}", _bin("companion") + ["run", "--config", str(plan.configs[v])],
+                            plan.logs / f"companion{v}.log")  # fmt: skip
+            info.event("companions started")
+            phase[0] = "formation flight"
+            t0_wall = None
+            while clock.now() < info.end_at_unix + opts.margin_s:
+                dead = procs.dead()
+                if dead:
+                    raise LaunchError(f"process exited during the flight: {dead}")
+                if t0_wall is None and clock.now() >= info.start_at_unix:
+                    t0_wall = time.time()
+                phase[0] = f"formation flight, step {max(0, math.floor(clock.now() / plan.ts) - k0)}/{plan.steps}"
+                await asyncio.sleep(0.1)
+            info.flight_wall_s = None if t0_wall is None else time.time() - t0_wall
+            info.event("flight window over")
+        finally:
+            # Land whatever flies, whatever happened above (not when the SITL itself is gone).
+            if sitl.poll() is None:
+                phase[0] = "landing"
+                try:
+                    await asyncio.gather(*(_land(v, links[v], opts, procs, info) for v in plan.vehicles
+                                           if links[v].state is not None and links[v].state.armed))  # fmt: skip
+                    info.landed = True
+                except LaunchError as exc:
+                    info.errors.append(str(exc))
+            ticker.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await ticker
+            if live is not None:
+                phase[0] = "done"
+                live.update(status_table(plan, links, tails, phase[0]), refresh=True)
+            if not build.done():
+                build.cancel()
+            with contextlib.suppress(BaseException):
+                await build
+
+
+def launch(opts: LaunchOptions) -> int:
+    """Fly the mission and write the report; the exit code (0 only when all went well)."""
+    import logging
+
+    info = RunInfo()
+    plan = prepare(opts)
+    logging.basicConfig(  # the ground station's own links (STATUSTEXT, retries) into a file, not the table
+        filename=plan.logs / "ground.log", level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s"
+    )
+    procs = Processes()
+    code = 0
+
+    async def main() -> None:
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
+        await fly(opts, plan, procs, info)
+
+    try:
+        asyncio.run(main())
+    except asyncio.CancelledError:
+        info.errors.append("interrupted")
+        code = 130
+    except LaunchError as exc:
+        info.errors.append(str(exc))
+        code = 1
+    finally:
+        # Companions first (their flight logs close), then the SITL (its truth log closes).
+        procs.stop({n for n, _, _ in procs.procs if n != "sitl"})
+        procs.stop()
+    info.total_wall_s = time.time() - info.started_wall
+    if not info.landed and code == 0:
+        code = 1
+    if info.start_at_unix is None:
+        print(f"sitl-sim fleet run: {'; '.join(info.errors) or 'no flight'}", file=sys.stderr)
+        return code or 1
+    from companion.flight_report import FlightReportError, build_report
+
+    try:
+        metrics = build_report(
+            plan.fleet_file, plan.logs, plan.truth_csv, plan.out_dir, run=info.as_dict(), figures=opts.figures,
+            speedup=opts.speedup,
+        )  # fmt: skip
+    except FlightReportError as exc:
+        print(f"sitl-sim fleet run: no report: {exc}", file=sys.stderr)
+        return code or 1
+    for err in info.errors:
+        print(f"sitl-sim fleet run: {err}", file=sys.stderr)
+    print(
+        f"{metrics['vehicles']} vehicles, {metrics['steps']} steps: final formation error "
+        f"{metrics['final_formation_error_m']:.3f} m, min separation {metrics['min_separation_m']:.3f} m (truth), "
+        f"bound violations {metrics['bound_violations']}, fallbacks {metrics['fallbacks']}; report in {plan.out_dir}",
+        flush=True,
+    )
+    return code

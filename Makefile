@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: demo test bench lint clean
+.PHONY: demo offline test bench lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,8 +14,11 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/companion simulate configs/paper_v5.yaml --out $(OUT)/paper_v5
-	@echo "report: $(OUT)/paper_v5/ (metrics.json, trajectories.csv, fig3_trajectories.png, fig4_displacements.png)"
+	$(VENV)/bin/sitl-sim fleet run configs/paper_v5.yaml --out $(OUT)/paper_v5 --speedup 4
+	@echo "report: $(OUT)/paper_v5/report.md (metrics.json, trajectories.csv, fig3_trajectories.png, fig4_displacements.png)"
+
+offline: $(STAMP)
+	$(VENV)/bin/companion simulate configs/paper_v5.yaml --out $(OUT)/paper_v5_offline
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
@@ -23,6 +26,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/nmpc.py
+	$(PY) bench/sitl.py
+	$(PY) bench/loop.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -101,12 +101,16 @@ class FormationAgent:
         return self.fleet.reference_state(k - self.reference_start_tick(k))
 
     # ------------------------------------------------------------------ one tick
-    def tick(self, k: int, own: VehicleState, peers: dict[int, PeerView], link_alive: bool) -> Decision:
+    def tick(
+        self, k: int, own: VehicleState, peers: dict[int, PeerView], link_alive: bool, telemetry_fresh: bool = True
+    ) -> Decision:
         fs = self.cfg.model.failsafe
-        may_command = link_alive and own.armed and own.airborne and own.guided
+        may_command = link_alive and telemetry_fresh and own.armed and own.airborne and own.guided
         reason = ""
         if not link_alive:
             reason = "MAVLink link silent"
+        elif not telemetry_fresh:
+            reason = "position telemetry stale"
         elif not own.guided:
             reason = f"not in the guided mode (custom_mode {own.mode})"
         elif not (own.armed and own.airborne):

@@ -55,14 +55,14 @@ class PeersConfig(_Strict):
     @field_validator("group")
     @classmethod
     def _group(cls, v: str) -> str:
-        if not ipaddress.ip_address(v).is_multicast:
-            raise ValueError(f"{v} is not a multicast address")
+        if not ipaddress.IPv4Address(v).is_multicast:  # the peer edge speaks IPv4 multicast
+            raise ValueError(f"{v} is not an IPv4 multicast address")
         return v
 
     @field_validator("interface")
     @classmethod
     def _iface(cls, v: str) -> str:
-        ipaddress.ip_address(v)
+        ipaddress.IPv4Address(v)
         return v
 
 

@@ -25,7 +25,7 @@ from .safety import Setpoint
 log = logging.getLogger("companion")
 
 RESEND_PERIOD_S = 0.2  # >= 5 Hz between ticks, in autopilot time
-STATE_STALE_S = 0.5  # telemetry older than this (wall) is not flown on
+STATE_STALE_S = 0.5  # position telemetry older than this (autopilot s) is not flown on
 ARDUPILOT_GUIDED = 4
 
 
@@ -164,7 +164,9 @@ class CompanionService:
         views = self._peer_views(k, mono, link.clock.rate)
         # Off the loop thread: the compiled solve releases the GIL, so heartbeats, telemetry
         # and peer reception go on while it runs (bench/loop.py measures it).
-        decision = await asyncio.to_thread(self.agent.tick, k, state, views, alive)
+        received = link.position_received
+        fresh = received is not None and (mono - received) * link.clock.rate <= STATE_STALE_S
+        decision = await asyncio.to_thread(self.agent.tick, k, state, views, alive, fresh)
         self.last_decision = decision
         if decision.setpoint is not None:
             sp = decision.setpoint

@@ -85,7 +85,9 @@ class FormationAgent:
         if at is not None:
             return math.ceil(at / self.ts)
         if self._k0 is None:
-            self._k0 = k  # no common start time given: V0 starts at this process's first tick
+            # No common start time given (a single vehicle, or a fleet started together by
+            # hand): V0 starts at this process's first tick. The launcher always sets one.
+            self._k0 = k
         return self._k0
 
     def reference_broadcast(self, k: int) -> Broadcast:
@@ -105,6 +107,7 @@ class FormationAgent:
         self, k: int, own: VehicleState, peers: dict[int, PeerView], link_alive: bool, telemetry_fresh: bool = True
     ) -> Decision:
         fs = self.cfg.model.failsafe
+        self.reference_start_tick(k)  # latch V0's start on this process's first tick, not on first use
         may_command = link_alive and telemetry_fresh and own.armed and own.airborne and own.guided
         reason = ""
         if not link_alive:

@@ -148,7 +148,6 @@ class CompanionService:
             k += 1
 
     async def _tick(self, k: int, link: MavlinkLink, peers: MulticastPeers, table: PeerTable, flight_log: FlightLog):
-        cfg = self.cfg
         ts = self.agent.ts
         self.stats.ticks += 1
         wake = time.monotonic()
@@ -156,7 +155,7 @@ class CompanionService:
         table.set_own_tick(k, now_ap)
         state = link.state
         mono = time.monotonic()
-        alive = link.alive(cfg.model.mavlink.link_timeout_s)
+        alive = self._link_alive(link)
         if state is None:
             self.stats.no_state += 1
             self._command = None
@@ -195,6 +194,12 @@ class CompanionService:
         flight_log.write(record)
         self.healthy.set()
 
+    def _link_alive(self, link: MavlinkLink) -> bool:
+        """Heard from the autopilot within link_timeout_s of autopilot time (the SITL's
+        speedup included), like every other time in the service."""
+        age = link.last_message_age() * (link.clock.rate if link.clock.valid else 1.0)
+        return link.connected and age <= self.cfg.model.mavlink.link_timeout_s
+
     def _stats_dict(self) -> dict:
         s = self.stats
         return {
@@ -223,7 +228,7 @@ class CompanionService:
             if cmd is None or state is None:
                 continue
             fresh = clock.now() - cmd.tick * ts < 1.5 * ts
-            if fresh and state.guided and state.armed and link.alive(self.cfg.model.mavlink.link_timeout_s):
+            if fresh and state.guided and state.armed and self._link_alive(link):
                 sp = cmd.setpoint
                 link.send_velocity(sp.forward, sp.left, sp.up, sp.yaw_rate, cmd.heading)
                 self.stats.resends += 1

@@ -113,6 +113,10 @@ def main() -> None:
         print(f"telemetry -> setpoint  median {np.median(tel):7.3f} ms  p99 {np.percentile(tel, 99):7.3f} ms")
         ratio = f" (ratio {busy / idle:.1f}x)" if idle > 0 else " (idle below the 10 ms CPU-clock resolution)"
         print(f"companion CPU: commanding {busy * 100:.2f} % of a core; idle baseline {idle * 100:.2f} %{ratio}")
+        lag = [r["counters"]["service"] for r in flying if "counters" in r]
+        if lag:
+            print(f"event-loop lag of a 10 ms timer while flying: p99 {lag[-1]['loop_lag_ms_p99']:.3f} ms, "
+                  f"max {lag[-1]['loop_lag_ms_max']:.3f} ms (solves run off the loop thread)")  # fmt: skip
         p99 = np.percentile(over, 99)
         print("targets:")
         print(f"  p99 <= 5 ms beyond the solve time: {p99:.3f} ms -> {'PASS' if p99 <= 5 else 'MISS'}")

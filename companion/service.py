@@ -15,6 +15,8 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from .agent import Decision, FormationAgent, PeerView
 from .config import VehicleConfig
 from .flight_log import FlightLog
@@ -25,6 +27,7 @@ from .safety import Setpoint
 log = logging.getLogger("companion")
 
 RESEND_PERIOD_S = 0.2  # >= 5 Hz between ticks, in autopilot time
+LAG_PROBE_S = 0.01
 STATE_STALE_S = 0.5  # position telemetry older than this (autopilot s) is not flown on
 ARDUPILOT_GUIDED = 4
 
@@ -51,6 +54,7 @@ class ServiceStats:
     resends: int = 0
     no_state: int = 0
     solve_ms: list[float] = field(default_factory=list)
+    loop_lag_ms: deque = field(default_factory=lambda: deque(maxlen=6000))  # event-loop responsiveness
 
 
 class CompanionService:
@@ -92,12 +96,21 @@ class CompanionService:
                         tg.create_task(self._receive(peers), name="peers-rx")
                         tg.create_task(self._control(link, peers, table, flight_log), name="control")
                         tg.create_task(self._resend(link), name="resend")
+                        tg.create_task(self._watch_loop_lag(), name="loop-lag")
                         if m.autonomy.arm_and_takeoff:
                             tg.create_task(self._autonomy(link), name="autonomy")
                         tg.create_task(self._stop_on(stop), name="stop")
                 except* _Stop:
                     pass
         log.info("stopped vehicle=%s %s", cfg.vehicle_id, " ".join(f"{k}={v}" for k, v in self._stats_dict().items()))
+
+    async def _watch_loop_lag(self) -> None:
+        """How late a 10 ms timer fires: the proof that solving (off the loop thread) never
+        holds up heartbeats, telemetry and peer reception."""
+        while True:
+            t0 = time.monotonic()
+            await asyncio.sleep(LAG_PROBE_S)
+            self.stats.loop_lag_ms.append((time.monotonic() - t0 - LAG_PROBE_S) * 1e3)
 
     async def _stop_on(self, stop: asyncio.Event) -> None:
         await stop.wait()
@@ -210,6 +223,8 @@ class CompanionService:
             "fallbacks": s.fallbacks,
             "resends": s.resends,
             "no_state": s.no_state,
+            "loop_lag_ms_max": round(max(s.loop_lag_ms, default=0.0), 3),
+            "loop_lag_ms_p99": round(float(np.percentile(s.loop_lag_ms, 99)), 3) if s.loop_lag_ms else 0.0,
         }
 
     # ------------------------------------------------------------------ between ticks

@@ -635,6 +635,8 @@ def test_sitl_guided_flight_over_udpin(sitl) -> None:
             assert await link.takeoff(5.0) is MavResult.ACCEPTED
             await wait_for(lambda: link.state.q[2] > 4.6, 6.0, "the climb to 5 m")
             await wait_for(lambda: abs(link.state.vel_enu[2]) < 0.2, 4.0, "the end of the climb")
+            # airborne means IN_AIR: the autopilot reports TAKEOFF until the climb is done
+            await wait_for(lambda: link.state.airborne, 4.0, "IN_AIR after the takeoff")
             s = link.state
             assert s.q[2] == pytest.approx(5.0, abs=0.6) and s.airborne and s.guided
 

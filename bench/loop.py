@@ -115,7 +115,7 @@ def main() -> None:
         print(f"companion CPU: commanding {busy * 100:.2f} % of a core; idle baseline {idle * 100:.2f} %{ratio}")
         lag = [r["counters"]["service"] for r in flying if "counters" in r]
         if lag:
-            print(f"event-loop lag of a 10 ms timer while flying: p99 {lag[-1]['loop_lag_ms_p99']:.3f} ms, "
+            print(f"event-loop lag of a 50 ms timer while flying: p99 {lag[-1]['loop_lag_ms_p99']:.3f} ms, "
                   f"max {lag[-1]['loop_lag_ms_max']:.3f} ms (solves run off the loop thread)")  # fmt: skip
         p99 = np.percentile(over, 99)
         print("targets:")

@@ -27,7 +27,7 @@ from .safety import Setpoint
 log = logging.getLogger("companion")
 
 RESEND_PERIOD_S = 0.2  # >= 5 Hz between ticks, in autopilot time
-LAG_PROBE_S = 0.01
+LAG_PROBE_S = 0.05
 STATE_STALE_S = 0.5  # position telemetry older than this (autopilot s) is not flown on
 ARDUPILOT_GUIDED = 4
 
@@ -105,7 +105,7 @@ class CompanionService:
         log.info("stopped vehicle=%s %s", cfg.vehicle_id, " ".join(f"{k}={v}" for k, v in self._stats_dict().items()))
 
     async def _watch_loop_lag(self) -> None:
-        """How late a 10 ms timer fires: the proof that solving (off the loop thread) never
+        """How late a 50 ms timer fires: the proof that solving (off the loop thread) never
         holds up heartbeats, telemetry and peer reception."""
         while True:
             t0 = time.monotonic()

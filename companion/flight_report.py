@@ -21,11 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from .flight_log import read_flight_log
-from .formation import VIRTUAL_LEADER
-from .geometry import formation_vector
 from .report import _atomic_write, count_bound_violations, write_report
 from .scenario import Scenario, load_scenario
-from .simulate import Trace
+from .simulate import Trace, formation_vectors, make_trace
 
 PEER_NOT_REJECTS = {"sent", "received", "send_errors", "send_backlog", "queue_full", "accepted", "self"}
 
@@ -104,29 +102,8 @@ def trace_from_logs(sc: Scenario, logs: dict[int, dict[int, dict]], k0: int) -> 
                 solve_s[j, i] = float(rec.get("solve_ms") or 0.0) / 1e3
                 iters[j, i] = int(rec.get("iterations") or 0)
     # where a record carried no d (idle, hold, missing), the formation vector from the q's
-    for j in range(K + 1):
-        for i in range(n):
-            if np.isnan(d[j, i]).any():
-                ql = q_ref[j] if leaders[i] == VIRTUAL_LEADER else q[j, ids.index(leaders[i])]
-                d[j, i] = formation_vector(ql, q[j, i])
-    cfg = sc.controller
-    trace = Trace(
-        vehicles=list(ids),
-        leaders=leaders,
-        ts=ts,
-        q=q,
-        q_ref=q_ref,
-        u=u,
-        d=d,
-        d_bar=np.array([form.d_bar(v) for v in ids]),
-        solve_s=solve_s,
-        iterations=iters,
-        status=status,
-        u_max=cfg.limits.u_max(ts),
-        du_max=cfg.limits.du_max(ts),
-        safe_distance=cfg.safe_distance,
-        extra={"unconverged": 0, "collision_form": cfg.collision.value},
-    )
+    formation_vectors(q, q_ref, ids, leaders, d)
+    trace = make_trace(sc, ids, leaders, q, q_ref, u, d, solve_s, iters, status, {})
     return trace, {"missing_ticks": missing, "not_commanding_ticks": not_commanding, "u_before": u_before}
 
 

@@ -108,14 +108,28 @@ def simulate(
             progress(k)
 
     leaders = [form.leader_of(v) for v in ids]
-    d = np.zeros((K + 1, n, 4))
-    for k in range(K + 1):
-        for i in range(n):
-            ql = q_ref[k] if leaders[i] == VIRTUAL_LEADER else q[k, index[leaders[i]]]
-            d[k, i] = formation_vector(ql, q[k, i])
+    d = formation_vectors(q, q_ref, ids, leaders)
+    return make_trace(scenario, ids, leaders, q, q_ref, u, d, solve_s, iters, status, {"unconverged": unconverged})
+
+
+def formation_vectors(q, q_ref, ids, leaders, d: np.ndarray | None = None) -> np.ndarray:
+    """d[k, i] of every vehicle against its leader (V0 = q_ref); with `d` given, only its NaN rows."""
+    out = np.full((q.shape[0], len(ids), 4), np.nan) if d is None else d
+    index = {v: i for i, v in enumerate(ids)}
+    for k in range(q.shape[0]):
+        for i in range(len(ids)):
+            if np.isnan(out[k, i]).any():
+                ql = q_ref[k] if leaders[i] == VIRTUAL_LEADER else q[k, index[leaders[i]]]
+                out[k, i] = formation_vector(ql, q[k, i])
+    return out
+
+
+def make_trace(scenario: Scenario, ids, leaders, q, q_ref, u, d, solve_s, iterations, status, extra: dict) -> Trace:
+    """A Trace with the scenario's bounds and desired displacements (offline or from flight logs)."""
+    cfg, form = scenario.controller, scenario.formation
     return Trace(
-        vehicles=ids,
-        leaders=leaders,
+        vehicles=list(ids),
+        leaders=list(leaders),
         ts=cfg.ts,
         q=q,
         q_ref=q_ref,
@@ -123,10 +137,10 @@ def simulate(
         d=d,
         d_bar=np.array([form.d_bar(v) for v in ids]),
         solve_s=solve_s,
-        iterations=iters,
+        iterations=iterations,
         status=status,
         u_max=cfg.limits.u_max(cfg.ts),
         du_max=cfg.limits.du_max(cfg.ts),
         safe_distance=cfg.safe_distance,
-        extra={"unconverged": unconverged, "collision_form": cfg.collision.value},
+        extra={"unconverged": 0, "collision_form": cfg.collision.value} | extra,
     )

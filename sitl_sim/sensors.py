@@ -15,6 +15,8 @@ import numpy as np
 
 from companion.geodesy import geodetic_to_ned, ned_to_geodetic, radii
 
+from .physics import quat_to_euler as euler_from_quat  # one quaternion convention: physics owns it
+
 __all__ = ["FleetSensors", "SensorNoise", "euler_from_quat", "geodetic_to_ned", "ned_to_geodetic", "radii"]
 
 
@@ -75,12 +77,3 @@ class FleetSensors:
 
     def baro_noise(self) -> np.ndarray:
         return self.baro_bias + self._rng.normal(0.0, self.noise.baro_sigma_m, self.n)
-
-
-def euler_from_quat(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 4) w, x, y, z body FRD -> NED quaternions to roll, pitch, yaw (ZYX)."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw

@@ -12,9 +12,9 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from .scenario import Scenario, ScenarioError, format_validation_error, load_scenario, read_yaml
+from .scenario import Scenario, ScenarioError, load_scenario, read_yaml, validate_mapping
 
 Pos = Annotated[float, Field(gt=0)]
 
@@ -167,12 +167,7 @@ def load_key(path: Path, source: str) -> bytes:
 
 
 def parse_vehicle_config(data: object, source: str, base: Path) -> VehicleConfig:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{source}: expected a mapping at the top level")
-    try:
-        model = VehicleConfigModel.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, source)) from None
+    model = validate_mapping(VehicleConfigModel, data, source, ConfigError)
     fleet_path = _resolve(base, model.fleet_file)
     try:
         fleet = load_scenario(fleet_path)

@@ -223,14 +223,18 @@ def format_validation_error(err: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
-def parse_scenario(data: object, source: str = "<scenario>") -> Scenario:
+def validate_mapping(model_cls, data: object, source: str, error: type[ValueError]):
+    """A top-level YAML mapping validated into `model_cls`; anything else raises `error` naming the field."""
     if not isinstance(data, dict):
-        raise ScenarioError(f"{source}: expected a mapping at the top level")
+        raise error(f"{source}: expected a mapping at the top level")
     try:
-        model = ScenarioModel.model_validate(data)
+        return model_cls.model_validate(data)
     except ValidationError as exc:
-        raise ScenarioError(format_validation_error(exc, source)) from None
-    return Scenario(model, source)
+        raise error(format_validation_error(exc, source)) from None
+
+
+def parse_scenario(data: object, source: str = "<scenario>") -> Scenario:
+    return Scenario(validate_mapping(ScenarioModel, data, source, ScenarioError), source)
 
 
 def read_yaml(path: Path, error: type[ValueError]) -> object:

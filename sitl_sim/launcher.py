@@ -331,39 +331,40 @@ async def _wait_for(cond, clock, sim_s: float, what: str, procs: Processes) -> N
 
 
 async def _takeoff(v: int, link, alt: float, opts: LaunchOptions, procs: Processes, info: RunInfo) -> None:
-    from companion.mavlink_link import CommandError, LinkError
-
     await _wait_for(lambda: link.sys_status is not None and link.sys_status.prearm_ok and link.state is not None,
                     link.clock, opts.boot_timeout_s, f"vehicle {v} armable", procs)  # fmt: skip
     info.event(f"vehicle {v} armable")
-    for attempt in range(5):
-        try:
-            await link.set_mode(ARDUPILOT_GUIDED)
-            if not (link.state and link.state.armed):
-                await link.arm()
-            await link.takeoff(alt)
-            break
-        except (LinkError, CommandError) as exc:
-            if attempt == 4:
-                raise LaunchError(f"vehicle {v}: GUIDED/arm/takeoff refused: {exc}") from None
-            await asyncio.sleep(1.0)
+
+    async def climb() -> None:
+        await link.set_mode(ARDUPILOT_GUIDED)
+        if not (link.state and link.state.armed):
+            await link.arm()
+        await link.takeoff(alt)
+
+    await _retry(climb, f"vehicle {v}: GUIDED/arm/takeoff refused", pause_s=1.0)
     info.event(f"vehicle {v} takeoff to {alt:.1f} m accepted")
     await _wait_for(lambda: link.state is not None and link.state.airborne and link.state.q[2] >= alt - 0.25,
                     link.clock, opts.takeoff_timeout_s, f"vehicle {v} at {alt:.1f} m", procs)  # fmt: skip
     info.event(f"vehicle {v} at {link.state.q[2]:.2f} m")
 
 
-async def _land(v: int, link, opts: LaunchOptions, procs: Processes, info: RunInfo) -> None:
+async def _retry(action, refused: str, pause_s: float, attempts: int = 5) -> None:
+    """A ground-station command sequence, tried a bounded number of times."""
     from companion.mavlink_link import CommandError, LinkError
 
-    for attempt in range(5):
+    for attempt in range(attempts):
         try:
-            await link.set_mode(ARDUPILOT_LAND)
-            break
+            await action()
+            return
         except (LinkError, CommandError) as exc:
-            if attempt == 4:
-                raise LaunchError(f"vehicle {v}: LAND refused: {exc}") from None
-            await asyncio.sleep(0.5)
+            if attempt == attempts - 1:
+                raise LaunchError(f"{refused}: {exc}") from None
+            await asyncio.sleep(pause_s)
+
+
+async def _land(v: int, link, opts: LaunchOptions, procs: Processes, info: RunInfo) -> None:
+
+    await _retry(lambda: link.set_mode(ARDUPILOT_LAND), f"vehicle {v}: LAND refused", pause_s=0.5)
     info.event(f"vehicle {v} LAND")
     await _wait_for(lambda: link.state is not None and not link.state.armed, link.clock, opts.land_timeout_s,
                     f"vehicle {v} disarmed", procs)  # fmt: skip

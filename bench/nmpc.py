@@ -286,7 +286,7 @@ def phases(runs: Sequence[Sequence[float]], n_agents: int, steps: int) -> dict[s
 
 
 def final_formation_error_m(trace: sim_mod.Trace) -> float:
-    return float(np.max(np.abs(trace.d[-1, :, :3] - trace.d_bar[:, :3])))
+    return float(np.max(np.abs(trace.d[-1, :, :3] - trace.d_bar[-1, :, :3])))
 
 
 # --------------------------------------------------------------------------- IPOPT

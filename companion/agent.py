@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import VehicleConfig
-from .formation import VIRTUAL_LEADER
+from .formation import VIRTUAL_LEADER, Formation, FormationError, check_same_tree
 from .geometry import formation_vector, rollout, step
 from .nmpc import AgentController, Broadcast, Fallback, Neighbour, NmpcResult
 from .safety import FenceState, Setpoint, choose_leader, clamp, geofence, neighbour_radius
@@ -78,6 +78,37 @@ class FormationAgent:
         self._mem = _Memory()
         self._k0: int | None = None  # V0's start tick
         self.base_radius = law.base_radius()
+        self._pushed: list[tuple[int, int, Formation]] = []  # (apply tick, version, formation), by tick
+        self._last_tick: int | None = None
+        self.ground_hold: str | None = None  # a ground station's "hold": brake and hover until resumed
+
+    # ------------------------------------------------------------------ the formation in effect
+    def schedule_formation(self, apply_tick: int, version: int, formation: Formation) -> None:
+        """Fly `formation` from tick `apply_tick` on. Refused (FormationError) unless it keeps
+        the vehicles and the tree, keeps the spacing, comes later than every tick already
+        flown and than the last scheduled one, and has a version above all before it."""
+        check_same_tree(self.fleet.formation, formation)
+        formation.check_spacing(self.base_radius)
+        if self._last_tick is not None and apply_tick <= self._last_tick:
+            raise FormationError(f"tick {apply_tick} has passed (now at tick {self._last_tick})")
+        if self._pushed and (version <= self._pushed[-1][1] or apply_tick <= self._pushed[-1][0]):
+            last_tick, last_version, _ = self._pushed[-1]
+            raise FormationError(
+                f"version {version} at tick {apply_tick} does not follow version {last_version} at tick {last_tick}"
+            )
+        self._pushed.append((apply_tick, version, formation))
+
+    def formation_at(self, k: int) -> tuple[int, Formation]:
+        """(version, formation) flown at tick k: the last pushed one that applies, else the
+        fleet file's schedule (version 0) counted from V0's start."""
+        for apply_tick, version, formation in reversed(self._pushed):
+            if apply_tick <= k:
+                return version, formation
+        return 0, self.fleet.formation_at_step(k - self.reference_start_tick(k))
+
+    @property
+    def formation_version(self) -> int:
+        return self.formation_at(self._last_tick)[0] if self._last_tick is not None else 0
 
     # ------------------------------------------------------------------ the virtual leader
     def reference_start_tick(self, k: int) -> int:
@@ -108,6 +139,8 @@ class FormationAgent:
     ) -> Decision:
         fs = self.cfg.model.failsafe
         self.reference_start_tick(k)  # latch V0's start on this process's first tick, not on first use
+        self._last_tick = k
+        version, formation = self.formation_at(k)
         may_command = link_alive and telemetry_fresh and own.armed and own.airborne and own.guided
         reason = ""
         if not link_alive:
@@ -128,11 +161,14 @@ class FormationAgent:
 
         grace = (1 + fs.leader_grace_ticks) * self.ts
         fresh_leaders = {v for v, pv in peers.items() if pv.age_s <= grace and align(pv.packet, k, self.p)}
-        choice = choose_leader(self.fleet.formation, self.me, fresh_leaders, fs.leader_lost)
+        choice = choose_leader(formation, self.me, fresh_leaders, fs.leader_lost)
         fence, fence_why = geofence(own.q, self.cfg.model.geofence, own.airborne)
-        if choice.leader is None or fence is FenceState.OUTSIDE:
-            why = choice.reason if choice.leader is None else f"geofence: {fence_why}"
-            return self._hold(k, own, why, Health.GEOFENCE if fence is FenceState.OUTSIDE else Health.HOLDING)
+        if fence is FenceState.OUTSIDE:
+            return self._hold(k, own, f"geofence: {fence_why}", Health.GEOFENCE)
+        if choice.leader is None:
+            return self._hold(k, own, choice.reason, Health.HOLDING)
+        if self.ground_hold is not None:
+            return self._hold(k, own, f"ground station: {self.ground_hold}", Health.HOLDING)
 
         if choice.leader == VIRTUAL_LEADER:
             leader_bc = self.reference_broadcast(k)
@@ -163,6 +199,7 @@ class FormationAgent:
         # where the leader is now: its k-1 broadcast moved by the input it applied at k-1
         ql = self.reference_q(k) if choice.leader == VIRTUAL_LEADER else step(leader_bc.q, leader_bc.plan[0])
         record = self._record(k, own, sp, result, choice.leader, ql, ages, choice.reason, cut)
+        record["formation_version"] = version
         return Decision(k, sp, packet, record, choice.reason, result)
 
     def _packet(self, k: int, own: VehicleState, plan: np.ndarray, health: Health) -> PeerPacket:

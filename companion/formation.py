@@ -118,3 +118,17 @@ def check_tree(leaders: Mapping[int, int]) -> None:
                 raise FormationError(f"vehicle {v}: the leader tree has a cycle {cycle}")
             seen.append(cur)
             cur = leaders[cur]
+
+
+def check_same_tree(current: Formation, new: Formation) -> None:
+    """A formation change in flight keeps the vehicles and who follows whom; only offsets move."""
+    if set(new.slots) != set(current.slots):
+        raise FormationError(
+            f"a change must keep the vehicles {current.vehicles}, this one has {new.vehicles}"
+        )
+    moved = [v for v in current.vehicles if new.leader_of(v) != current.leader_of(v)]
+    if moved:
+        raise FormationError(
+            "a change must keep the leader tree: "
+            + ", ".join(f"vehicle {v} follows {current.leader_of(v)}, not {new.leader_of(v)}" for v in moved)
+        )

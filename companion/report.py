@@ -23,12 +23,12 @@ BOUND_TOL = 1e-9
 
 def formation_errors(trace: Trace) -> np.ndarray:
     """(K+1, N): norm of the position part of d - d_bar."""
-    return np.linalg.norm(trace.d[:, :, :3] - trace.d_bar[None, :, :3], axis=2)
+    return np.linalg.norm(trace.d[:, :, :3] - trace.d_bar[:, :, :3], axis=2)
 
 
 def heading_errors(trace: Trace) -> np.ndarray:
     """(K+1, N): wrapped heading part of d - d_bar, rad."""
-    e = trace.d[:, :, 3] - trace.d_bar[None, :, 3]
+    e = trace.d[:, :, 3] - trace.d_bar[:, :, 3]
     return (e + np.pi) % (2 * np.pi) - np.pi
 
 
@@ -66,7 +66,7 @@ def min_separation(trace: Trace) -> tuple[float, tuple[int, int] | None, int | N
 def compute_metrics(trace: Trace) -> dict:
     err = formation_errors(trace)
     head = heading_errors(trace)
-    dz = np.abs(trace.d[:, :, 2] - trace.d_bar[None, :, 2])
+    dz = np.abs(trace.d[:, :, 2] - trace.d_bar[:, :, 2])
     settle = settle_step(err < SETTLE_TOL_M)
     h_settle = settle_step(dz < SETTLE_TOL_M)
     sep, pair, sep_k = min_separation(trace)
@@ -133,7 +133,7 @@ def trajectories_csv(trace: Trace) -> str:
                 + [f"{x:.6f}" for x in q]
                 + [f"{x:.6f}" for x in vel]
                 + [f"{x:.6f}" for x in trace.d[k, i]]
-                + [f"{x:.6f}" for x in trace.d_bar[i]]
+                + [f"{x:.6f}" for x in trace.d_bar[k, i]]
                 + tail
             )
     return buf.getvalue()

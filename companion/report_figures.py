@@ -145,13 +145,13 @@ def plot_displacements(trace: Trace, path: str | Path) -> Path:
         colour, _ = _style(i)
         for row, (name, unit, span) in enumerate(_ROWS):
             ax = axes[row, i]
-            actual, desired = trace.d[:, i, row], float(trace.d_bar[i, row])
+            actual, desired = trace.d[:, i, row], trace.d_bar[: k_max + 1, i, row]
             if row == 3:
                 # Wrapped so a heading difference near +-pi is not drawn as a 360 deg jump.
                 actual = np.degrees(wrap_angle(actual))
-                desired = float(np.degrees(wrap_angle(desired)))
+                desired = np.degrees(wrap_angle(desired))
             ax.plot(ks, actual, "-", color=colour, lw=1.2)
-            ax.axhline(desired, color="k", ls="--", lw=1.0)
+            ax.step(ks, desired, "--", where="post", color="k", lw=1.0)
             ax.grid(True, lw=0.3)
             _floor_span(ax, span)
             if i == 0:

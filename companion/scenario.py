@@ -15,7 +15,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .formation import Formation, FormationError, Offset, Slot
+from .formation import Formation, FormationError, Offset, Slot, check_same_tree
 from .nmpc import ControllerConfig, Limits, Weights
 from .nmpc_problem import CollisionForm
 
@@ -118,6 +118,14 @@ class FormationModel(_Strict):
         )
 
 
+class FormationChangeModel(_Strict):
+    """From `at_step` steps after V0's start on, the fleet flies `formation` (same vehicles and
+    leader tree, other offsets): a change of the tree needs the vehicles on the ground."""
+
+    at_step: Annotated[int, Field(ge=0)]
+    formation: FormationModel
+
+
 class StartModel(Pose):
     id: Annotated[int, Field(ge=1, le=250)]
 
@@ -143,6 +151,7 @@ class ScenarioModel(_Strict):
     collision: CollisionModel = CollisionModel()
     reference: ReferenceModel = ReferenceModel()
     formation: FormationModel
+    formation_changes: list[FormationChangeModel] = []
     start: list[StartModel]
 
 
@@ -171,6 +180,18 @@ class Scenario:
             self.formation.check_spacing(radius)
         except FormationError as exc:
             raise ScenarioError(f"{source}: formation.vehicles: {exc} (safe distance plus margin)") from exc
+        self.changes: list[tuple[int, Formation]] = []
+        for i, change in enumerate(model.formation_changes):
+            where = f"{source}: formation_changes.{i}"
+            try:
+                new = change.formation.build()
+                check_same_tree(self.formation, new)
+                new.check_spacing(radius)
+            except FormationError as exc:
+                raise ScenarioError(f"{where}: {exc}") from exc
+            if self.changes and change.at_step <= self.changes[-1][0]:
+                raise ScenarioError(f"{where}: at_step {change.at_step} must come after the previous change")
+            self.changes.append((change.at_step, new))
         ids = {s.id for s in model.start}
         if ids != set(self.formation.vehicles) or len(ids) != len(model.start):
             raise ScenarioError(
@@ -188,6 +209,20 @@ class Scenario:
     @property
     def vehicles(self) -> list[int]:
         return self.formation.vehicles
+
+    def formation_at_step(self, j: int) -> Formation:
+        """The formation flown j steps after V0's start (before it: the first one)."""
+        current = self.formation
+        for at, form in self.changes:
+            if at > j:
+                break
+            current = form
+        return current
+
+    def d_bar_schedule(self, steps: int) -> np.ndarray:
+        """(steps + 1, N, 4): every vehicle's desired displacement at each step."""
+        ids = self.vehicles
+        return np.array([[self.formation_at_step(j).d_bar(v) for v in ids] for j in range(steps + 1)])
 
     def start_q(self) -> dict[int, np.ndarray]:
         return {s.id: s.q() for s in self.model.start}

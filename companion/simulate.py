@@ -29,7 +29,7 @@ class Trace:
     q_ref: np.ndarray  # (K+1, 4) virtual leader
     u: np.ndarray  # (K, N, 4) applied normalised inputs
     d: np.ndarray  # (K+1, N, 4) formation vectors against each vehicle's leader
-    d_bar: np.ndarray  # (N, 4)
+    d_bar: np.ndarray  # (K+1, N, 4): desired displacements, step by step (formations change in flight)
     solve_s: np.ndarray  # (K, N)
     iterations: np.ndarray  # (K, N)
     status: np.ndarray  # (K, N) object: "ok" or the fallback kind
@@ -84,6 +84,7 @@ def simulate(
     unconverged = 0
 
     for k in range(K):
+        form_k = scenario.formation_at_step(k)
         inbox = outbox
         ref_bc = reference_broadcast(scenario, q_ref_prev if k == 0 else q_ref[k - 1], k)
         outbox = {}
@@ -92,6 +93,7 @@ def simulate(
             lead = form.leader_of(v)
             leader_bc = ref_bc if lead == VIRTUAL_LEADER else inbox[lead]
             others = [Neighbour(inbox[o], radius) for o in ids if o != v] if collision else []
+            agents[v].set_d_bar(form_k.d_bar(v))
             res: NmpcResult = agents[v].solve(
                 q[k, i], applied[v], leader_bc, others, force_failure=force_failure(k, v) if force_failure else None
             )
@@ -124,9 +126,12 @@ def formation_vectors(q, q_ref, ids, leaders, d: np.ndarray | None = None) -> np
     return out
 
 
-def make_trace(scenario: Scenario, ids, leaders, q, q_ref, u, d, solve_s, iterations, status, extra: dict) -> Trace:
-    """A Trace with the scenario's bounds and desired displacements (offline or from flight logs)."""
-    cfg, form = scenario.controller, scenario.formation
+def make_trace(
+    scenario: Scenario, ids, leaders, q, q_ref, u, d, solve_s, iterations, status, extra: dict, d_bar=None
+) -> Trace:
+    """A Trace with the scenario's bounds and desired displacements (offline or from flight logs;
+    `d_bar` (K+1, N, 4) when the flight's own record of them is to be used)."""
+    cfg = scenario.controller
     return Trace(
         vehicles=list(ids),
         leaders=list(leaders),
@@ -135,7 +140,7 @@ def make_trace(scenario: Scenario, ids, leaders, q, q_ref, u, d, solve_s, iterat
         q_ref=q_ref,
         u=u,
         d=d,
-        d_bar=np.array([form.d_bar(v) for v in ids]),
+        d_bar=scenario.d_bar_schedule(u.shape[0]) if d_bar is None else d_bar,
         solve_s=solve_s,
         iterations=iterations,
         status=status,

@@ -38,6 +38,6 @@ def test_safe_and_within_bounds(run):
 def test_vehicles_had_to_cross_and_climb(run):
     """The start is not the formation: wings swapped, mixed heights."""
     _, trace, _ = run
-    err0 = abs(trace.d[0, :, :3] - trace.d_bar[:, :3]).max()
+    err0 = abs(trace.d[0, :, :3] - trace.d_bar[0, :, :3]).max()
     assert err0 > 3.0
     assert (trace.q[0, :, 2] == 0).any() and (trace.q[-1, :, 2] > 2.9).all()

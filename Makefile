@@ -5,7 +5,9 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-.PHONY: demo offline test bench lint clean
+SYSDEPS := mosquitto nftables  # the real MQTT broker and the packet-loss rules the tests use
+
+.PHONY: demo offline test bench lint clean sysdeps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,7 +22,16 @@ demo: $(STAMP)
 offline: $(STAMP)
 	$(VENV)/bin/companion simulate configs/paper_v5.yaml --out $(OUT)/paper_v5_offline
 
-test: $(STAMP)
+# Debian's packages the tests need, installed when missing (CI runs as root; elsewhere the
+# tests that need them fail and say what is missing).
+sysdeps:
+	@missing=""; for p in $(SYSDEPS); do dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "ok installed" || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then echo "installing$$missing"; \
+	    (apt-get install -y -qq --no-install-recommends $$missing || (apt-get update -qq && apt-get install -y -qq --no-install-recommends $$missing)) >/dev/null; \
+	  else echo "not root: cannot install$$missing (the tests that need them will fail)"; fi; fi
+
+test: $(STAMP) sysdeps
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
 

@@ -83,13 +83,16 @@ class FormationAgent:
         self.ground_hold: str | None = None  # a ground station's "hold": brake and hover until resumed
 
     # ------------------------------------------------------------------ the formation in effect
-    def schedule_formation(self, apply_tick: int, version: int, formation: Formation) -> None:
+    def schedule_formation(
+        self, apply_tick: int, version: int, formation: Formation, *, catch_up: bool = False
+    ) -> None:
         """Fly `formation` from tick `apply_tick` on. Refused (FormationError) unless it keeps
         the vehicles and the tree, keeps the spacing, comes later than every tick already
-        flown and than the last scheduled one, and has a version above all before it."""
+        flown (unless `catch_up`: a companion that (re)starts adopts what the fleet already
+        flies) and than the last scheduled one, and has a version above all before it."""
         check_same_tree(self.fleet.formation, formation)
         formation.check_spacing(self.base_radius)
-        if self._last_tick is not None and apply_tick <= self._last_tick:
+        if not catch_up and self._last_tick is not None and apply_tick <= self._last_tick:
             raise FormationError(f"tick {apply_tick} has passed (now at tick {self._last_tick})")
         if self._pushed and (version <= self._pushed[-1][1] or apply_tick <= self._pushed[-1][0]):
             last_tick, last_version, _ = self._pushed[-1]

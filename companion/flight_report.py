@@ -68,6 +68,7 @@ def trace_from_logs(sc: Scenario, logs: dict[int, dict[int, dict]], k0: int) -> 
     missing = {str(v): 0 for v in ids}
     not_commanding = {str(v): 0 for v in ids}
     u_before = np.zeros((n, 4))
+    d_bar = sc.d_bar_schedule(K)  # replaced by what each companion flew (pushed formations included)
     for i, v in enumerate(ids):
         recs = logs.get(v, {})
         window = [k for k in recs if k0 <= k <= k0 + K]
@@ -86,6 +87,8 @@ def trace_from_logs(sc: Scenario, logs: dict[int, dict[int, dict]], k0: int) -> 
             q[j, i] = rec["q"]
             if rec.get("d") is not None and not rec.get("_missing"):
                 d[j, i] = rec["d"]
+                if rec.get("d_bar") is not None:
+                    d_bar[j, i] = rec["d_bar"]
             if j == K:
                 break
             if rec.get("_missing"):
@@ -103,7 +106,7 @@ def trace_from_logs(sc: Scenario, logs: dict[int, dict[int, dict]], k0: int) -> 
                 iters[j, i] = int(rec.get("iterations") or 0)
     # where a record carried no d (idle, hold, missing), the formation vector from the q's
     formation_vectors(q, q_ref, ids, leaders, d)
-    trace = make_trace(sc, ids, leaders, q, q_ref, u, d, solve_s, iters, status, {})
+    trace = make_trace(sc, ids, leaders, q, q_ref, u, d, solve_s, iters, status, {}, d_bar=d_bar)
     return trace, {"missing_ticks": missing, "not_commanding_ticks": not_commanding, "u_before": u_before}
 
 
@@ -206,6 +209,13 @@ def build_report(
             "flight_wall_s", "total_wall_s", "landed", "errors", "start_at_unix", "end_at_unix", "k0")}  # fmt: skip
         if speedup:
             extra["run"]["speedup"] = speedup
+        if run.get("network"):
+            extra["network"] = run["network"]
+    sent = {v: (s or {}).get("peer_sent", 0) for v, s in extra["link"].items()}
+    for v, s in extra["link"].items():
+        expected = sum(n for o, n in sent.items() if o != v)
+        if s and expected:
+            s["peer_delivery"] = s["peer_accepted"] / expected  # of what the others sent, what we took
     metrics = write_report(trace, out_dir, figures=figures, extra=extra)
     _atomic_write(out_dir / "report.md", report_markdown(sc, metrics, run or {}).encode())
     return metrics
@@ -249,20 +259,32 @@ def report_markdown(sc: Scenario, m: dict, run: dict) -> str:
         "",
         "## Links (last counters record of each vehicle)",
         "",
-        "| vehicle | MAVLink rx | tx | drops | peer sent | received | accepted | rejected | deadline misses "
-        "| skipped | fallbacks |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| vehicle | MAVLink rx | tx | drops | peer sent | received | accepted | delivered | rejected "
+        "| deadline misses | skipped | fallbacks |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v, s in m["link"].items():
         if not s:
-            lines.append(f"| {v} | - | - | - | - | - | - | - | - | - | - |")
+            lines.append(f"| {v} | - | - | - | - | - | - | - | - | - | - | - |")
             continue
         rej = ", ".join(f"{k} {n}" for k, n in sorted(s["peer_rejected"].items())) or "0"
+        delivered = s.get("peer_delivery")
         lines.append(
             f"| {v} | {s['mavlink_rx']} | {s['mavlink_tx']} | {s['mavlink_drops']} | {s['peer_sent']} | "
-            f"{s['peer_received']} | {s['peer_accepted']} | {rej} | {s['deadline_misses']} | {s['skipped_ticks']} "
-            f"| {s['fallbacks']} |"
+            f"{s['peer_received']} | {s['peer_accepted']} | {_f(delivered and 100 * delivered, '.1f')} % | {rej} "
+            f"| {s['deadline_misses']} | {s['skipped_ticks']} | {s['fallbacks']} |"
         )
+    lines += ["", "Delivered: packets accepted from the others over the packets they sent (whole run)."]
+    net = m.get("network")
+    if net:
+        lines += [
+            "",
+            "## Network (namespaces joined by a bridge)",
+            "",
+            f"Loss set on the bridge: {100 * net['configured_loss']:.0f} % (nftables numgen random); frames "
+            f"forwarded {net['frames_forwarded']}, dropped {net['frames_dropped']} "
+            f"({100 * net['measured_loss']:.1f} %).",
+        ]
     lines += ["", "## Figures", ""]
     for name in m.get("figures", []):
         lines.append(f"![{name}]({name})")

@@ -153,6 +153,9 @@ class ScenarioModel(_Strict):
     formation: FormationModel
     formation_changes: list[FormationChangeModel] = []
     start: list[StartModel]
+    # SITL parameters the fleet launcher sets on every simulated vehicle (wind, GPS noise...);
+    # the offline simulator and real vehicles ignore them.
+    sitl_params: dict[str, float] = {}
 
 
 class Scenario:

@@ -133,10 +133,15 @@ def vehicle(
     type=click.Path(dir_okay=False),
     help="write every vehicle's ground truth here (CSV, 10 Hz of sim time, fleet frame of --home)",
 )
+@click.option(
+    "--netns",
+    metavar="PREFIX",
+    help="serve vehicle I from network namespace PREFIX-vI (made by sitl_sim.netns; needs root)",
+)
 @AUTOPILOT_OPTION
 @click.pass_context
 def fleet(
-    ctx, count, scenario, home, spacing, speedup, out_base, host, params, seed, duration, truth_log, autopilot
+    ctx, count, scenario, home, spacing, speedup, out_base, host, params, seed, duration, truth_log, netns, autopilot
 ) -> None:
     """N vehicles in one process (instances 1..N, sysid = instance); `fleet run` flies a whole mission."""
     if ctx.invoked_subcommand is not None:
@@ -154,7 +159,16 @@ def fleet(
         specs, instances = fleet_specs(count, base_home, spacing)
     extra = _params(params)
     specs = [VehicleSpec(s.instance, s.sysid, s.home, extra, autopilot) for s in specs]
-    plans = [LinkPlan(host=host, udp_out=((out[0], out[1] + 10 * (i - 1)),) if out else ()) for i in instances]
+    from .netns import vehicle_namespace
+
+    plans = [
+        LinkPlan(
+            host=host,
+            udp_out=((out[0], out[1] + 10 * (i - 1)),) if out else (),
+            netns=vehicle_namespace(netns, i) if netns else None,
+        )
+        for i in instances
+    ]
     extra_cfg = {}
     if truth_log:
         from .truth_log import TruthLog
@@ -177,7 +191,28 @@ def fleet(
 @click.option("--margin", type=float, default=3.0, show_default=True, help="s of sim time flown after the last step")
 @click.option("--no-figures", is_flag=True, help="skip the PNG figures")
 @click.option("--no-live", is_flag=True, help="no live status table")
-def fleet_run(scenario_file, out_dir, speedup, base_port, peer_port, datum, lead, margin, no_figures, no_live) -> None:
+@click.option("--netns", is_flag=True,
+              help="each vehicle (SITL and companion) in its own network namespace, on one bridge; root")  # fmt: skip
+@click.option("--netns-prefix", default=None, help="namespace names PREFIX-sw, -gs, -vI (default nd + the pid)")
+@click.option("--loss", type=click.FloatRange(0, 99), default=0.0, show_default=True,
+              help="percent of frames the bridge drops (nftables numgen random); needs --netns")  # fmt: skip
+@click.option("--param", "params", multiple=True, help="NAME=VALUE for every SITL vehicle (after the scenario's)")
+def fleet_run(
+    scenario_file,
+    out_dir,
+    speedup,
+    base_port,
+    peer_port,
+    datum,
+    lead,
+    margin,
+    no_figures,
+    no_live,
+    netns,
+    netns_prefix,
+    loss,
+    params,
+) -> None:
     """Fly SCENARIO with the SITL fleet and one `companion` process per vehicle; report into --out."""
     from pathlib import Path
 
@@ -198,6 +233,10 @@ def fleet_run(scenario_file, out_dir, speedup, base_port, peer_port, datum, lead
         margin_s=margin,
         figures=not no_figures,
         live=not no_live,
+        netns=netns or netns_prefix is not None,
+        netns_prefix=netns_prefix,
+        loss=loss / 100.0,
+        params=_params(params),
     )
     try:
         sys.exit(launch(opts))

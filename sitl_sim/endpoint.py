@@ -56,6 +56,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import socket
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -65,6 +66,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from sitl_sim import streams
 from sitl_sim.autopilot_api import Autopilot, Command, Home, PositionTargetLocal, Source, Status
 from sitl_sim.mavlink_codec import FtpHeader, LinkCodec, Message, ftp_nak_payload, statustext_messages
+from sitl_sim.netns import socket_in
 from sitl_sim.parameters import ParamTable
 from sitl_sim.streams import Sample, StreamGroup, StreamSchedule, Telemetry
 
@@ -108,6 +110,7 @@ class LinkConfig:
     params_per_tick: int = 10
     max_tcp_clients: int = 8
     max_tx_backlog: int = 256 * 1024
+    netns: str | None = None  # the network namespace the sockets live in (sitl_sim.netns); None: this one
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -264,9 +267,7 @@ class VehicleLink:
         loop = asyncio.get_running_loop()
         try:
             if self.config.tcp_port is not None:
-                self._server = await loop.create_server(
-                    lambda: _TcpProtocol(self), host=self.config.host, port=self.config.tcp_port
-                )
+                self._server = await loop.create_server(lambda: _TcpProtocol(self), sock=self._listening_socket())
             for host, port in self.config.udp_out:
                 await self._open_udp_out(loop, host, port)
         except OSError as exc:
@@ -275,10 +276,29 @@ class VehicleLink:
 
     async def _open_udp_out(self, loop: asyncio.AbstractEventLoop, host: str, port: int) -> None:
         # A connected UDP socket: it accepts datagrams from the target only, like ArduPilot's udpclient.
-        transport, _ = await loop.create_datagram_endpoint(
-            lambda: _UdpOutProtocol(self), local_addr=(self.config.host, 0), remote_addr=(host, port)
-        )
+        sock = socket_in(self.config.netns, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            sock.bind((self.config.host, 0))
+            sock.connect((host, port))
+        except OSError:
+            sock.close()
+            raise
+        transport, _ = await loop.create_datagram_endpoint(lambda: _UdpOutProtocol(self), sock=sock)
         self._udp_transports.append(transport)
+
+    def _listening_socket(self) -> socket.socket:
+        # Made here rather than by create_server so that it can live in the vehicle's own namespace.
+        sock = socket_in(self.config.netns, socket.SOCK_STREAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.setblocking(False)
+            sock.bind((self.config.host, self.config.tcp_port))
+            sock.listen(100)
+        except OSError:
+            sock.close()
+            raise
+        return sock
 
     async def aclose(self) -> None:
         if self._server is not None:

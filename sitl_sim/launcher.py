@@ -32,6 +32,8 @@ from pathlib import Path
 
 import yaml
 
+from .netns import FleetNetwork, NetnsError, NetworkPlan, inside
+
 ARDUPILOT_GUIDED = 4
 ARDUPILOT_LAND = 9
 GCS_SYSID = 255
@@ -61,6 +63,10 @@ class LaunchOptions:
     boot_timeout_s: float = 120.0  # sim s for every vehicle to become armable
     takeoff_timeout_s: float = 60.0  # sim s
     land_timeout_s: float = 90.0  # sim s from LAND to disarmed
+    netns: bool = False  # each vehicle in its own network namespace, joined by a bridge (root)
+    netns_prefix: str | None = None  # default: nd + the launcher's pid
+    loss: float = 0.0  # probability that the bridge drops a frame (with netns)
+    params: dict[str, float] = field(default_factory=dict)  # SITL parameters on top of the scenario's
 
 
 @dataclass
@@ -77,6 +83,15 @@ class RunPlan:
     steps: int
     takeoff_alt: dict[int, float]
     datum: tuple[float, float, float]
+    sitl_params: dict[str, float]
+    network: NetworkPlan | None = None
+
+    def namespace(self, v: int) -> str | None:
+        return self.network.vehicle(v) if self.network else None
+
+    def sitl_address(self, v: int) -> str:
+        """Where the ground station reaches vehicle v's SITL."""
+        return self.network.address(v) if self.network else "127.0.0.1"
 
 
 @dataclass
@@ -91,6 +106,7 @@ class RunInfo:
     flight_wall_s: float | None = None
     total_wall_s: float | None = None
     landed: bool = False
+    network: dict | None = None  # the bridge's frame counters (netns runs)
     errors: list[str] = field(default_factory=list)
     events: list[tuple[float, str]] = field(default_factory=list)
 
@@ -145,6 +161,21 @@ def prepare(opts: LaunchOptions) -> RunPlan:
     key_file.chmod(0o600)
     d = sc.model.datum
     assert d is not None
+    from .parameters import ParamTable
+
+    table = ParamTable()
+    for name, value in sc.model.sitl_params.items():
+        if name not in table or not table.set(name, value):
+            raise LaunchError(f"{opts.scenario}: sitl_params.{name}: unknown SITL parameter or {value} out of range")
+    network = None
+    if opts.netns:
+        try:
+            prefix = opts.netns_prefix or f"nd{os.getpid() % 100000}"
+            network = NetworkPlan(prefix=prefix, vehicles=tuple(sc.vehicles), loss=opts.loss)
+        except ValueError as exc:
+            raise LaunchError(f"--netns: {exc}") from None
+    elif opts.loss:
+        raise LaunchError("--loss needs --netns: loss is injected on the namespaces' bridge")
     configs = {}
     for v in sc.vehicles:
         port = opts.base_port + 10 * (v - 1)
@@ -157,7 +188,7 @@ def prepare(opts: LaunchOptions) -> RunPlan:
             "peers": {
                 "group": opts.peer_group,
                 "port": opts.peer_port,
-                "interface": "127.0.0.1",
+                "interface": network.address(v) if network else "127.0.0.1",
                 "key_file": str(key_file),
             },  # fmt: skip
             "autonomy": {"arm_and_takeoff": False},  # the launcher is the ground station
@@ -179,6 +210,8 @@ def prepare(opts: LaunchOptions) -> RunPlan:
         steps=sc.model.steps,
         takeoff_alt={v: max(starts[v], MIN_TAKEOFF_M) for v in sc.vehicles},
         datum=(d.lat_deg, d.lon_deg, d.alt_amsl_m),
+        sitl_params={**sc.model.sitl_params, **opts.params},
+        network=network,
     )
 
 
@@ -383,6 +416,12 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
         "fleet", "--scenario", str(plan.fleet_file), "--home", home, "--speedup", f"{opts.speedup:g}",
         "--out-base", f"udp:127.0.0.1:{opts.base_port}", "--truth-log", str(plan.truth_csv),
     ]  # fmt: skip
+    for name, value in plan.sitl_params.items():
+        argv += ["--param", f"{name}={value:g}"]
+    if plan.network:
+        # Each vehicle's sockets in its own namespace: the companion there reaches it on its
+        # loopback, the ground station across the bridge.
+        argv += ["--netns", plan.network.prefix, "--host", "0.0.0.0"]
     build = asyncio.create_task(asyncio.to_thread(prebuild_solvers, plan))
     sitl = procs.start("sitl", argv, sitl_log)
     info.event("SITL started")
@@ -394,7 +433,7 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
     async with contextlib.AsyncExitStack() as stack:
         links: dict[int, MavlinkLink] = {}
         for v in plan.vehicles:
-            link = MavlinkLink(f"tcp:127.0.0.1:{5760 + 10 * v}", v, plan.datum, own_sysid=GCS_SYSID,
+            link = MavlinkLink(f"tcp:{plan.sitl_address(v)}:{5760 + 10 * v}", v, plan.datum, own_sysid=GCS_SYSID,
                                compid=GCS_COMPID, streams=GCS_STREAMS)  # fmt: skip
             links[v] = await stack.enter_async_context(link)
         live = (
@@ -435,7 +474,9 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
             _write_yaml(plan.fleet_file, plan.fleet_data)
             info.event(f"V0 starts at GPS {info.start_at_unix:.3f} (tick {k0})")
             for v in plan.vehicles:
-                procs.start(f"companion{v}", _bin("companion") + ["run", "--config", str(plan.configs[v])],
+                ns = plan.namespace(v)
+                inside_ns = ["ip", "netns", "exec", ns] if ns else []
+                procs.start(f"companion{v}", inside_ns + _bin("companion") + ["run", "--config", str(plan.configs[v])],
                             plan.logs / f"companion{v}.log")  # fmt: skip
             info.event("companions started")
             phase[0] = "formation flight"
@@ -491,18 +532,30 @@ def launch(opts: LaunchOptions) -> int:
             loop.add_signal_handler(sig, task.cancel)
         await fly(opts, plan, procs, info)
 
-    try:
-        asyncio.run(main())
-    except asyncio.CancelledError:
-        info.errors.append("interrupted")
-        code = 130
-    except LaunchError as exc:
-        info.errors.append(str(exc))
-        code = 1
-    finally:
-        # Companions first (their flight logs close), then the SITL (its truth log closes).
-        procs.stop({n for n, _, _ in procs.procs if n != "sitl"})
-        procs.stop()
+    network: FleetNetwork | None = None
+    with contextlib.ExitStack() as stack:
+        try:
+            if plan.network:
+                network = stack.enter_context(FleetNetwork(plan.network))
+                info.event(
+                    f"network namespaces {plan.network.prefix}-* up, bridge loss {100 * plan.network.loss:.0f} %"
+                )
+                # The ground station's own sockets (and every thread it starts) in its namespace.
+                stack.enter_context(inside(plan.network.ground))
+            asyncio.run(main())
+        except asyncio.CancelledError:
+            info.errors.append("interrupted")
+            code = 130
+        except (LaunchError, NetnsError) as exc:
+            info.errors.append(str(exc))
+            code = 1
+        finally:
+            # Companions first (their flight logs close), then the SITL (its truth log closes).
+            procs.stop({n for n, _, _ in procs.procs if n != "sitl"})
+            procs.stop()
+            if network is not None:
+                with contextlib.suppress(NetnsError):
+                    info.network = network.counters()
     info.total_wall_s = time.time() - info.started_wall
     if not info.landed and code == 0:
         code = 1

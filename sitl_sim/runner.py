@@ -31,6 +31,7 @@ class LinkPlan:
     tcp_port: int | None = None  # default: 5760 + 10 * instance
     udp_out: tuple[tuple[str, int], ...] = ()
     signing_key: bytes | None = None
+    netns: str | None = None  # the network namespace this vehicle's sockets live in
 
 
 @dataclass
@@ -78,11 +79,12 @@ async def run(cfg: RunConfig, stop: asyncio.Event | None = None, ready: asyncio.
                 tcp_port=tcp,
                 udp_out=plan.udp_out,
                 signing_key=plan.signing_key,
+                netns=plan.netns,
             )
             link = VehicleLink(sim.copters[i], sim.params[i], lambda: sim.t, conf)
             links.append(await stack.enter_async_context(link))
             outs = " ".join(f"udpout:{h}:{p}" for h, p in plan.udp_out)
-            where = f"tcp:{plan.host}:{link.tcp_port} {outs}".rstrip()
+            where = f"tcp:{plan.host}:{link.tcp_port} {outs}".rstrip() + (f" netns={plan.netns}" if plan.netns else "")
             print(f"SITL vehicle instance={spec.instance} sysid={spec.sysid} {where}", flush=True)
         print(f"SITL READY vehicles={len(links)} speedup={cfg.speedup:g}", flush=True)
         if ready:

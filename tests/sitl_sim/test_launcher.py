@@ -9,27 +9,20 @@ that is 15900 and 15910; multicast 15992 (15990/15991 belong to bench/loop.py); 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import yaml
+from launchkit import ours as _ours
+from launchkit import sitl_sim as _sitl_sim
 
 REPO = Path(__file__).resolve().parents[2]
 BASE_PORT = 15300  # + 10 * (61 - 1) = 15900, + 10 * (62 - 1) = 15910
 PEER_PORT = 15992
 
 pytestmark = pytest.mark.integration
-
-
-def _sitl_sim() -> list[str]:
-    script = Path(sys.executable).parent / "sitl-sim"
-    if script.exists():
-        return [str(script)]
-    return [sys.executable, "-c", "from sitl_sim.cli import main; main()"]
 
 
 def _scenario(tmp_path: Path) -> Path:
@@ -45,22 +38,6 @@ def _scenario(tmp_path: Path) -> Path:
     path = tmp_path / "two.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
-
-
-def _ours(tmp_path: Path) -> list[tuple[int, str]]:
-    """Live processes whose command line names tmp_path (the launcher's children do)."""
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            cmd = (Path("/proc") / pid / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            stat = (Path("/proc") / pid / "stat").read_text()
-        except OSError:
-            continue
-        if str(tmp_path) in cmd and ") Z " not in stat:  # zombies are already gone
-            found.append((int(pid), cmd))
-    return found
 
 
 @pytest.mark.timeout(240)

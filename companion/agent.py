@@ -16,7 +16,7 @@ from .config import VehicleConfig
 from .formation import VIRTUAL_LEADER, Formation, FormationError, check_same_tree
 from .geometry import formation_vector, rollout, step
 from .nmpc import AgentController, Broadcast, Fallback, Neighbour, NmpcResult
-from .safety import FenceState, Setpoint, choose_leader, clamp, geofence, neighbour_radius
+from .safety import FenceState, Setpoint, choose_leader, clamp, geofence, neighbour_radius, right_of_way_radius
 from .state import Health, PeerPacket, VehicleState
 
 
@@ -100,6 +100,17 @@ class FormationAgent:
                 f"version {version} at tick {apply_tick} does not follow version {last_version} at tick {last_tick}"
             )
         self._pushed.append((apply_tick, version, formation))
+
+    def cancel_formation(self, version: int) -> None:
+        """Drop the pushed `version` before it applies (a ground station's abort: the push was
+        not taken by the whole fleet). Refused (FormationError) when it is not scheduled, or
+        when its tick has been flown already: it applied, and a formation in effect stays."""
+        entry = next((e for e in self._pushed if e[1] == version), None)
+        if entry is None:
+            raise FormationError(f"version {version} is not scheduled")
+        if self._last_tick is not None and entry[0] <= self._last_tick:
+            raise FormationError(f"version {version} applied at tick {entry[0]} (now at tick {self._last_tick})")
+        self._pushed = [e for e in self._pushed if e[1] != version]  # a new list: a tick may be reading the old one
 
     def formation_at(self, k: int) -> tuple[int, Formation]:
         """(version, formation) flown at tick k: the last pushed one that applies, else the
@@ -186,7 +197,8 @@ class FormationAgent:
             bc = align(pv.packet, k, self.p)
             if bc is None:
                 continue
-            radius = neighbour_radius(self.base_radius, pv.age_s, self.ts, fs.neighbour_margin_mps)
+            r0 = right_of_way_radius(self.me, v, self.base_radius, self.fleet.controller.safe_distance)
+            radius = neighbour_radius(r0, pv.age_s, self.ts, fs.neighbour_margin_mps)
             neighbours.append(Neighbour(bc, radius))
             ages[v] = pv.age_s
         deadline = fs.solver_deadline_fraction * self.ts

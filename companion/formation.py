@@ -123,9 +123,7 @@ def check_tree(leaders: Mapping[int, int]) -> None:
 def check_same_tree(current: Formation, new: Formation) -> None:
     """A formation change in flight keeps the vehicles and who follows whom; only offsets move."""
     if set(new.slots) != set(current.slots):
-        raise FormationError(
-            f"a change must keep the vehicles {current.vehicles}, this one has {new.vehicles}"
-        )
+        raise FormationError(f"a change must keep the vehicles {current.vehicles}, this one has {new.vehicles}")
     moved = [v for v in current.vehicles if new.leader_of(v) != current.leader_of(v)]
     if moved:
         raise FormationError(

@@ -70,6 +70,17 @@ def geofence(q: np.ndarray, fence: GeofenceConfig, airborne: bool) -> tuple[Fenc
     return FenceState.INSIDE, ""
 
 
+def right_of_way_radius(me: int, other: int, base_radius: float, safe_distance: float) -> float:
+    """The radius `me` keeps from `other`'s broadcast plan. The lower id has the right of way:
+    the higher id keeps the full margin from it, the lower id only the bare safe distance from
+    the higher one (a backstop). When both dodge each other's last plan, a symmetric
+    encounter (two wings swapping sides) makes both dodge the same way, step after step;
+    with one of them yielding, the one that yields plans against a plan that will not move
+    because of it. Measured offline on configs/v_line_v_wind.yaml: the closest pair went
+    from 0.10 m to 0.76 m."""
+    return base_radius if other < me else safe_distance
+
+
 def neighbour_radius(base_radius: float, age_s: float, ts: float, margin_mps: float) -> float:
     """Data one tick old is what the law expects (tau = 1); every second older widens the
     radius by what the neighbour could have moved meanwhile."""
@@ -84,9 +95,7 @@ class LeaderChoice:
     reason: str
 
 
-def choose_leader(
-    formation: Formation, me: int, fresh: set[int], policy: LeaderLost
-) -> LeaderChoice:
+def choose_leader(formation: Formation, me: int, fresh: set[int], policy: LeaderLost) -> LeaderChoice:
     """The configured leader when fresh (V0 always is); else the policy: hold, or the first
     fresh leader up the configured chain with the offsets composed along it. Never a vehicle
     that is not above this one in the configured tree."""

@@ -15,6 +15,7 @@ import numpy as np
 from .formation import VIRTUAL_LEADER
 from .geometry import formation_vector, rollout, step
 from .nmpc import AgentController, Broadcast, Neighbour, NmpcResult
+from .safety import right_of_way_radius
 from .scenario import Scenario
 
 
@@ -92,7 +93,11 @@ def simulate(
             i = index[v]
             lead = form.leader_of(v)
             leader_bc = ref_bc if lead == VIRTUAL_LEADER else inbox[lead]
-            others = [Neighbour(inbox[o], radius) for o in ids if o != v] if collision else []
+            others = (
+                [Neighbour(inbox[o], right_of_way_radius(v, o, radius, cfg.safe_distance)) for o in ids if o != v]
+                if collision
+                else []
+            )
             agents[v].set_d_bar(form_k.d_bar(v))
             res: NmpcResult = agents[v].solve(
                 q[k, i], applied[v], leader_bc, others, force_failure=force_failure(k, v) if force_failure else None

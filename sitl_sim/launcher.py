@@ -32,6 +32,8 @@ from pathlib import Path
 
 import yaml
 
+from companion.mavlink_link import LinkError
+
 from .netns import FleetNetwork, NetnsError, NetworkPlan, inside
 
 ARDUPILOT_GUIDED = 4
@@ -433,8 +435,9 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
     async with contextlib.AsyncExitStack() as stack:
         links: dict[int, MavlinkLink] = {}
         for v in plan.vehicles:
+            # A lossy bridge drops SYNs too: TCP's own retries (1 s, 3 s, ...) need the long timeout.
             link = MavlinkLink(f"tcp:{plan.sitl_address(v)}:{5760 + 10 * v}", v, plan.datum, own_sysid=GCS_SYSID,
-                               compid=GCS_COMPID, streams=GCS_STREAMS)  # fmt: skip
+                               compid=GCS_COMPID, streams=GCS_STREAMS, connect_timeout=15.0)  # fmt: skip
             links[v] = await stack.enter_async_context(link)
         live = (
             stack.enter_context(
@@ -546,7 +549,7 @@ def launch(opts: LaunchOptions) -> int:
         except asyncio.CancelledError:
             info.errors.append("interrupted")
             code = 130
-        except (LaunchError, NetnsError) as exc:
+        except (LaunchError, NetnsError, LinkError) as exc:
             info.errors.append(str(exc))
             code = 1
         finally:

@@ -1,0 +1,135 @@
+"""Formation changes in flight: the scenario's schedule, pushed formations in the agent, and the
+right-of-way rule that keeps a vehicle crossing another's path clear of it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from companion.formation import Formation, FormationError, Offset, Slot
+from companion.report import compute_metrics
+from companion.scenario import ScenarioError, load_scenario, parse_scenario
+from companion.simulate import simulate
+
+V = [
+    {"id": 1, "leader": 0},
+    {"id": 2, "leader": 1, "forward": -2.5, "right": -2.5},
+    {"id": 3, "leader": 1, "forward": -2.5, "right": 2.5},
+]
+LINE = [
+    {"id": 1, "leader": 0},
+    {"id": 2, "leader": 1, "right": 2.5},
+    {"id": 3, "leader": 1, "right": -2.5},
+]
+
+
+def _three(changes: list[dict]) -> dict:
+    return {
+        "name": "three",
+        "ts_s": 1.0,
+        "steps": 60,
+        "horizon": 3,
+        "reference": {"start": {"z": 4}, "speed_mps": 0.3},
+        "formation": {"vehicles": V},
+        "formation_changes": changes,
+        "start": [{"id": 1, "z": 4}, {"id": 2, "x": -2.5, "y": 2.5, "z": 4}, {"id": 3, "x": -2.5, "y": -2.5, "z": 4}],
+    }
+
+
+def test_schedule_switches_desired_displacements_at_the_step() -> None:
+    sc = parse_scenario(_three([{"at_step": 20, "formation": {"vehicles": LINE}}]))
+    assert sc.formation_at_step(19) is sc.formation
+    assert sc.formation_at_step(20).d_bar(2)[1] == pytest.approx(2.5)  # d = leader - follower: right 2.5 -> +2.5
+    sched = sc.d_bar_schedule(60)
+    assert sched.shape == (61, 3, 4)
+    assert np.allclose(sched[19], sched[0]) and not np.allclose(sched[20], sched[0])
+
+
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        ({"at_step": 5, "formation": {"vehicles": [*LINE[:2], {"id": 3, "leader": 2, "right": -5}]}}, "leader tree"),
+        ({"at_step": 5, "formation": {"vehicles": LINE[:2]}}, "keep the vehicles"),
+        (
+            {"at_step": 5, "formation": {"vehicles": [LINE[0], {"id": 2, "leader": 1, "right": 0.3}, LINE[2]]}},
+            "apart",
+        ),  # fmt: skip
+    ],
+)
+def test_bad_changes_are_refused_naming_the_entry(change: dict, words: str) -> None:
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(_three([change]), "f.yaml")
+    assert "f.yaml: formation_changes.0" in str(err.value) and words in str(err.value)
+
+
+def test_changes_must_come_in_order() -> None:
+    line = {"vehicles": LINE}
+    with pytest.raises(ScenarioError, match="after the previous change"):
+        parse_scenario(_three([{"at_step": 30, "formation": line}, {"at_step": 30, "formation": line}]))
+
+
+def test_offline_flight_follows_the_schedule_and_keeps_apart(configs: Path) -> None:
+    """configs/v_line_v_wind.yaml shortened: V -> line with the wings swapping sides (V2/V4 and
+    V3/V5 cross each other's paths), then back, with the 10 Hz controller. (With the paper's
+    0.25 m/s^2 and 3 s horizon two vehicles that meet early in the change close faster than
+    they can brake: 0.69 m measured on this geometry.)"""
+    data = yaml.safe_load((configs / "v_line_v_wind.yaml").read_text())
+    data["steps"] = 650
+    data["formation_changes"][0]["at_step"] = 150
+    data["formation_changes"][1]["at_step"] = 400
+    sc = parse_scenario(data)
+    trace = simulate(sc)
+    m = compute_metrics(trace)
+    err = np.linalg.norm(trace.d[:, :, :3] - trace.d_bar[:, :, :3], axis=2)
+    assert err[149].max() < 0.1 and err[399].max() < 0.1  # settled in each shape before it changes
+    assert err[151].max() > 4.0  # the change itself is a big step
+    assert m["final_formation_error_m"] < 0.1
+    assert m["min_separation_m"] >= sc.controller.safe_distance, (m["min_separation_pair"], m["min_separation_step"])
+
+
+def _agent_formation(right: float) -> Formation:
+    return Formation({1: Slot(0, Offset()), 2: Slot(1, Offset(-2.5, right)), 3: Slot(1, Offset(-2.5, -right))})
+
+
+def test_pushed_formation_rules(service_agent) -> None:
+    agent = service_agent
+    agent._last_tick = 100
+    with pytest.raises(FormationError, match="has passed"):
+        agent.schedule_formation(100, 1, _agent_formation(3.0))
+    agent.schedule_formation(110, 1, _agent_formation(3.0))
+    with pytest.raises(FormationError, match="does not follow"):
+        agent.schedule_formation(120, 1, _agent_formation(3.5))
+    with pytest.raises(FormationError, match="tree"):
+        agent.schedule_formation(130, 2, Formation({1: Slot(0, Offset()), 2: Slot(1, Offset(-2.5)),
+                                                    3: Slot(2, Offset(-2.5))}))  # fmt: skip
+    assert agent.formation_at(109)[0] == 0
+    version, form = agent.formation_at(110)
+    assert version == 1 and form.d_bar(2)[1] == pytest.approx(3.0)
+    agent.cancel_formation(1)
+    assert agent.formation_at(110)[0] == 0
+
+
+@pytest.fixture
+def service_agent(tmp_path: Path):
+    from companion.agent import FormationAgent
+    from companion.config import parse_vehicle_config
+
+    fleet = _three([])
+    fleet["datum"] = {"lat_deg": 43.6, "lon_deg": 13.5}
+    (tmp_path / "fleet.yaml").write_text(yaml.safe_dump(fleet))
+    (tmp_path / "key").write_text("ab" * 32)
+    cfg = parse_vehicle_config(
+        {"vehicle_id": 2, "fleet_file": "fleet.yaml", "mavlink": {"url": "udpin:127.0.0.1:15999"},
+         "peers": {"key_file": "key"}},
+        "vehicle.yaml", tmp_path,
+    )  # fmt: skip
+    return FormationAgent(cfg)
+
+
+def test_scenario_files_with_changes_load(configs: Path) -> None:
+    sc = load_scenario(configs / "v_line_v_wind.yaml")
+    assert [at for at, _ in sc.changes] == [400, 900]
+    assert sc.model.sitl_params["SIM_WIND_SPD"] == 3.0

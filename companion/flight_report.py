@@ -211,6 +211,16 @@ def build_report(
             extra["run"]["speedup"] = speedup
         if run.get("network"):
             extra["network"] = run["network"]
+        cpu, window = run.get("cpu_s") or {}, run.get("cpu_window_wall_s")
+        if cpu and window:
+            comp = sum(t for n, t in cpu.items() if n.startswith("companion"))
+            extra["cpu"] = {
+                "wall_s": window,
+                "companions_cpu_s": comp,
+                "companions_cores": comp / window,
+                "per_companion_cores_max": max(t for n, t in cpu.items() if n.startswith("companion")) / window,
+                "sitl_cpu_s": cpu.get("sitl"),
+            }
     sent = {v: (s or {}).get("peer_sent", 0) for v, s in extra["link"].items()}
     for v, s in extra["link"].items():
         expected = sum(n for o, n in sent.items() if o != v)
@@ -275,6 +285,15 @@ def report_markdown(sc: Scenario, m: dict, run: dict) -> str:
             f"| {s['deadline_misses']} | {s['skipped_ticks']} | {s['fallbacks']} |"
         )
     lines += ["", "Delivered: packets accepted from the others over the packets they sent (whole run)."]
+    cpu = m.get("cpu")
+    if cpu:
+        lines += [
+            "",
+            f"CPU from the companions' start to the end of the flight window ({cpu['wall_s']:.1f} s wall): "
+            f"companions {cpu['companions_cpu_s']:.1f} s = {cpu['companions_cores']:.2f} cores "
+            f"(the busiest {100 * cpu['per_companion_cores_max']:.1f} % of a core); the SITL process "
+            f"{_f(cpu['sitl_cpu_s'], '.1f')} s since its start.",
+        ]
     net = m.get("network")
     if net:
         lines += [

@@ -109,6 +109,8 @@ class RunInfo:
     total_wall_s: float | None = None
     landed: bool = False
     network: dict | None = None  # the bridge's frame counters (netns runs)
+    cpu_s: dict[str, float] = field(default_factory=dict)  # per child process, at the end of the flight
+    cpu_window_wall_s: float | None = None  # wall time over which the companions' CPU was spent
     errors: list[str] = field(default_factory=list)
     events: list[tuple[float, str]] = field(default_factory=list)
 
@@ -254,6 +256,16 @@ class Processes:
         )  # fmt: skip
         self.procs.append((name, proc, fh))
         return proc
+
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU time (user + system) each live child has used so far, from /proc."""
+        tick = os.sysconf("SC_CLK_TCK")
+        out = {}
+        for name, p, _ in self.procs:
+            with contextlib.suppress(OSError, ValueError, IndexError):
+                fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                out[name] = (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+        return out
 
     def dead(self) -> list[tuple[str, int]]:
         return [(n, p.returncode) for n, p, _ in self.procs if p.poll() is not None]
@@ -482,6 +494,7 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
                 procs.start(f"companion{v}", inside_ns + _bin("companion") + ["run", "--config", str(plan.configs[v])],
                             plan.logs / f"companion{v}.log")  # fmt: skip
             info.event("companions started")
+            companions_wall = time.time()
             phase[0] = "formation flight"
             t0_wall = None
             while clock.now() < info.end_at_unix + opts.margin_s:
@@ -493,6 +506,8 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
                 phase[0] = f"formation flight, step {max(0, math.floor(clock.now() / plan.ts) - k0)}/{plan.steps}"
                 await asyncio.sleep(0.1)
             info.flight_wall_s = None if t0_wall is None else time.time() - t0_wall
+            info.cpu_s = procs.cpu_seconds()
+            info.cpu_window_wall_s = time.time() - companions_wall
             info.event("flight window over")
         finally:
             # Land whatever flies, whatever happened above (not when the SITL itself is gone).

@@ -7,6 +7,9 @@ from pathlib import Path
 
 import click
 
+from .fleet_cli import fleet, push
+from .formation_cli import formation
+
 
 @click.group()
 def main() -> None:
@@ -92,3 +95,8 @@ def simulate(scenario: Path, out_dir: Path, no_collision: bool, no_figures: bool
         f"solve median {sm['median']:.3f} ms p99 {sm['p99']:.3f} ms"
     )
     console.print(f"report in {out_dir}/ (metrics.json, trajectories.csv, figures)")
+
+
+main.add_command(formation)
+formation.add_command(push)  # `companion formation push`: the MQTT ground link (fleet_cli.py)
+main.add_command(fleet)

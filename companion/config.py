@@ -11,6 +11,7 @@ import ipaddress
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
+from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -121,6 +122,76 @@ class LogConfig(_Strict):
         return v.lower()
 
 
+class GroundTlsConfig(_Strict):
+    """TLS to the broker: the CA that signed its certificate, and this companion's own
+    certificate and key when the broker asks for one (mutual TLS)."""
+
+    ca_file: Path
+    cert_file: Path | None = None
+    key_file: Path | None = None  # None: the key is in cert_file
+
+    @model_validator(mode="after")
+    def _pair(self):
+        if self.key_file is not None and self.cert_file is None:
+            raise ValueError("key_file needs cert_file (the client certificate it belongs to)")
+        return self
+
+
+class GroundConfig(_Strict):
+    """The MQTT ground link (companion/ground_link.py): status out, formation updates and
+    commands in. Absent: the companion flies without a ground link."""
+
+    broker: str = Field(description="mqtt://HOST[:PORT] (1883) or mqtts://HOST[:PORT] (8883, TLS)")
+    username: str | None = None
+    password_file: Path | None = None  # one line: the password (read when connecting)
+    tls: GroundTlsConfig | None = None  # mqtts:// without it: the system's CA certificates
+    topic_prefix: str = "ndmpc"
+    status_hz: Annotated[float, Field(ge=0.2, le=5.0)] = 1.0  # wall-clock rate of the status message
+
+    @field_validator("broker")
+    @classmethod
+    def _broker(cls, v: str) -> str:
+        parse_broker_url(v)
+        return v
+
+    @field_validator("topic_prefix")
+    @classmethod
+    def _prefix(cls, v: str) -> str:
+        if not v or any(c in v for c in "+#\0") or v.startswith("/") or v.endswith("/") or "//" in v:
+            raise ValueError(f"{v!r}: topic levels without wildcards (+, #), no leading, trailing or empty level")
+        return v
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.password_file is not None and self.username is None:
+            raise ValueError("password_file needs username")
+        if self.tls is not None and parse_broker_url(self.broker)[0] != "mqtts":
+            raise ValueError(f"tls is set but broker {self.broker!r} is not mqtts://")
+        return self
+
+    @property
+    def endpoint(self) -> tuple[str, str, int]:
+        """(scheme, host, port) of the broker."""
+        return parse_broker_url(self.broker)
+
+
+def parse_broker_url(url: str) -> tuple[str, str, int]:
+    """mqtt://HOST[:PORT] or mqtts://HOST[:PORT] -> (scheme, host, port); ValueError otherwise."""
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError:
+        raise ValueError(f"{url!r}: want mqtt://HOST:PORT or mqtts://HOST:PORT") from None
+    if parts.scheme not in ("mqtt", "mqtts") or not parts.hostname or parts.path not in ("", "/"):
+        raise ValueError(f"{url!r}: want mqtt://HOST:PORT or mqtts://HOST:PORT")
+    if parts.username or parts.password or parts.query or parts.fragment:
+        raise ValueError(f"{url!r}: no credentials or query in the URL (username, password_file)")
+    if port == 0:
+        raise ValueError(f"{url!r}: port 0")
+    default = 8883 if parts.scheme == "mqtts" else 1883
+    return parts.scheme, parts.hostname, default if port is None else port
+
+
 class VehicleConfigModel(_Strict):
     vehicle_id: Annotated[int, Field(ge=1, le=250)]
     fleet_file: Path
@@ -131,6 +202,7 @@ class VehicleConfigModel(_Strict):
     failsafe: FailsafeConfig = FailsafeConfig()
     autonomy: AutonomyConfig = AutonomyConfig()
     log: LogConfig = LogConfig()
+    ground: GroundConfig | None = None
 
 
 class VehicleConfig:
@@ -166,6 +238,32 @@ def load_key(path: Path, source: str) -> bytes:
     return key
 
 
+def _resolve_ground(ground: GroundConfig | None, base: Path, source: str) -> GroundConfig | None:
+    """Paths of the ground section resolved against the config's folder; every file must be readable."""
+    if ground is None:
+        return None
+
+    def readable(name: str, p: Path | None) -> Path | None:
+        if p is None:
+            return None
+        path = _resolve(base, p)
+        try:
+            path.read_bytes()
+        except OSError as exc:
+            raise ConfigError(f"{source}: ground.{name}: cannot read {path}: {exc.strerror}") from None
+        return path
+
+    update: dict = {"password_file": readable("password_file", ground.password_file)}
+    if ground.tls is not None:
+        tls = ground.tls
+        update["tls"] = tls.model_copy(update={
+            "ca_file": readable("tls.ca_file", tls.ca_file),
+            "cert_file": readable("tls.cert_file", tls.cert_file),
+            "key_file": readable("tls.key_file", tls.key_file),
+        })  # fmt: skip
+    return ground.model_copy(update=update)
+
+
 def parse_vehicle_config(data: object, source: str, base: Path) -> VehicleConfig:
     model = validate_mapping(VehicleConfigModel, data, source, ConfigError)
     fleet_path = _resolve(base, model.fleet_file)
@@ -185,6 +283,7 @@ def parse_vehicle_config(data: object, source: str, base: Path) -> VehicleConfig
             "fleet_file": fleet_path,
             "peers": model.peers.model_copy(update={"key_file": _resolve(base, model.peers.key_file)}),
             "log": model.log.model_copy(update={"dir": _resolve(base, model.log.dir)}),
+            "ground": _resolve_ground(model.ground, base, source),
         }
     )
     return VehicleConfig(model, fleet, key, source)

@@ -148,6 +148,7 @@ def link_stats(counters_rec: dict | None) -> dict:
         "at_tick": counters_rec.get("k"),
         "mavlink_rx": sum(v for k, v in link.items() if k.startswith("rx.")),
         "mavlink_tx": sum(v for k, v in link.items() if k.startswith("tx.")),
+        "mavlink_lost": link.get("seq.lost", 0),
         "mavlink_drops": sum(v for k, v in link.items() if k.startswith(("drop.", "tx_drop."))),
         "mavlink_reconnects": link.get("link.disconnects", 0),
         "commands_timed_out": link.get("cmd.timeout", 0),
@@ -211,6 +212,8 @@ def build_report(
             extra["run"]["speedup"] = speedup
         if run.get("network"):
             extra["network"] = run["network"]
+        if run.get("ground_links"):
+            extra["ground_links"] = run["ground_links"]
         cpu, window = run.get("cpu_s") or {}, run.get("cpu_window_wall_s")
         if cpu and window:
             comp = sum(t for n, t in cpu.items() if n.startswith("companion"))
@@ -269,22 +272,34 @@ def report_markdown(sc: Scenario, m: dict, run: dict) -> str:
         "",
         "## Links (last counters record of each vehicle)",
         "",
-        "| vehicle | MAVLink rx | tx | drops | peer sent | received | accepted | delivered | rejected "
+        "| vehicle | MAVLink rx | lost | tx | drops | peer sent | received | accepted | delivered | rejected "
         "| deadline misses | skipped | fallbacks |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v, s in m["link"].items():
         if not s:
-            lines.append(f"| {v} | - | - | - | - | - | - | - | - | - | - | - |")
+            lines.append(f"| {v} |" + " - |" * 12)
             continue
         rej = ", ".join(f"{k} {n}" for k, n in sorted(s["peer_rejected"].items())) or "0"
         delivered = s.get("peer_delivery")
         lines.append(
-            f"| {v} | {s['mavlink_rx']} | {s['mavlink_tx']} | {s['mavlink_drops']} | {s['peer_sent']} | "
+            f"| {v} | {s['mavlink_rx']} | {s.get('mavlink_lost', 0)} | {s['mavlink_tx']} | {s['mavlink_drops']} | "
+            f"{s['peer_sent']} | "
             f"{s['peer_received']} | {s['peer_accepted']} | {_f(delivered and 100 * delivered, '.1f')} % | {rej} "
             f"| {s['deadline_misses']} | {s['skipped_ticks']} | {s['fallbacks']} |"
         )
-    lines += ["", "Delivered: packets accepted from the others over the packets they sent (whole run)."]
+    lines += [
+        "",
+        "Delivered: packets accepted from the others over the packets they sent (whole run). Lost: "
+        "MAVLink frames missing from the autopilot's sequence numbers.",
+    ]
+    ground = m.get("ground_links")
+    if ground:
+        lines += [
+            "",
+            "Ground station links (the launcher, over TCP): "
+            + "; ".join(f"V{v} rx {g['rx']} lost {g['lost']} reconnects {g['reconnects']}" for v, g in ground.items()),
+        ]
     cpu = m.get("cpu")
     if cpu:
         lines += [

@@ -263,6 +263,7 @@ class _Codec:
         self._mav = M.MAVLink(None, srcSystem=0, srcComponent=compid)
         self._mav.robust_parsing = True  # bad frames come back as BAD_DATA instead of raising
         self._counters = counters
+        self._last_seq: dict[tuple[int, int], int] = {}
 
     @property
     def src_system(self) -> int:
@@ -271,6 +272,17 @@ class _Codec:
     @src_system.setter
     def src_system(self, sysid: int) -> None:
         self._mav.srcSystem = sysid
+
+    def _count_gap(self, msg: Message) -> None:
+        # Each sender numbers its frames 0..255: a jump is frames lost on the way (seq.lost).
+        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        seq = msg.get_seq()
+        last = self._last_seq.get(key)
+        if last is not None:
+            gap = (seq - last - 1) % 256
+            if 0 < gap < 128:  # a larger jump is a restart or a duplicate, not a loss
+                self._counters["seq.lost"] += gap
+        self._last_seq[key] = seq
 
     def encode(self, msg: Message) -> bytes:
         frame = msg.pack(self._mav)
@@ -288,6 +300,7 @@ class _Codec:
                 elif kind.startswith("UNKNOWN_"):
                     self._counters["drop.unknown_type"] += 1
                 else:
+                    self._count_gap(msg)
                     out.append(msg)
                 msg = self._mav.parse_char(b"")
         except Exception:  # pymavlink raising past robust parsing: drop the buffer, keep the link

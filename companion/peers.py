@@ -162,20 +162,23 @@ def encode(packet: PeerPacket, key: bytes) -> bytes:
         raise PacketError("nonfinite", "q or plan (or a plan value beyond float32)")
     if not packet.ts_s > 0:
         raise PacketError("range", f"ts_s {packet.ts_s} must be > 0")
-    body = _HEADER.pack(
-        MAGIC,
-        VERSION,
-        0,
-        packet.fleet_id,
-        packet.vehicle_id,
-        p,
-        packet.tick,
-        packet.sender_time_s,
-        packet.ts_s,
-        packet.mode,
-        int(packet.health),
-        *q.tolist(),
-    ) + plan32.tobytes()
+    body = (
+        _HEADER.pack(
+            MAGIC,
+            VERSION,
+            0,
+            packet.fleet_id,
+            packet.vehicle_id,
+            p,
+            packet.tick,
+            packet.sender_time_s,
+            packet.ts_s,
+            packet.mode,
+            int(packet.health),
+            *q.tolist(),
+        )
+        + plan32.tobytes()
+    )
     return body + _tag(key, body)
 
 

@@ -23,6 +23,7 @@ from .flight_log import FlightLog
 from .mavlink_link import CommandError, LinkError, MavlinkLink
 from .peers import MulticastPeers, PeerTable
 from .safety import Setpoint
+from .systemd_notify import notify_systemd
 
 log = logging.getLogger("companion")
 
@@ -99,6 +100,11 @@ class CompanionService:
                         tg.create_task(self._watch_loop_lag(), name="loop-lag")
                         if m.autonomy.arm_and_takeoff:
                             tg.create_task(self._autonomy(link), name="autonomy")
+                        if m.ground is not None:  # the MQTT ground link: never raises, never blocks a tick
+                            from .ground_link import GroundLink
+
+                            tg.create_task(GroundLink(self, link, peers, table).run(), name="ground")
+                        tg.create_task(notify_systemd(self), name="systemd-notify")  # READY, WATCHDOG (healthy)
                         tg.create_task(self._stop_on(stop), name="stop")
                 except* _Stop:
                     pass
@@ -205,7 +211,12 @@ class CompanionService:
             record["counters"] = {"peers": dict(peers.counters), "table": dict(table.counters),
                                   "link": dict(link.counters), "service": self._stats_dict()}  # fmt: skip
         flight_log.write(record)
-        self.healthy.set()
+        # Healthy (systemd watchdog, systemd_notify.py): a tick on the autopilot's time, its clock heard within
+        # max(2 Ts, link_timeout_s). A clock only extrapolating (autopilot frozen or silent) ticks on a guess.
+        if link.clock.sample_age() * link.clock.rate <= max(2 * ts, self.cfg.model.mavlink.link_timeout_s):
+            self.healthy.set()
+        else:
+            self.healthy.clear()
 
     def _link_alive(self, link: MavlinkLink) -> bool:
         """Heard from the autopilot within link_timeout_s of autopilot time (the SITL's

@@ -42,3 +42,16 @@ autonomy:
 log:
   dir: flight-logs                # per-tick flight log (JSON lines) and the service log
   level: info                     # debug | info | warning | error
+
+# ground:                         # optional: the MQTT ground link (absent: no ground link at all)
+#   broker: mqtt://127.0.0.1:1883 # mqtt://HOST[:PORT] (default 1883) | mqtts://HOST[:PORT] (TLS, default 8883)
+#   username: drone1              # optional
+#   password_file: ground.pass    # optional (needs username): one line, the password
+#   tls:                          # optional, only with mqtts:// (without it: the system's CA certificates)
+#     ca_file: ca.crt             # the CA that signed the broker's certificate
+#     cert_file: drone1.crt       # optional: this companion's certificate (mutual TLS)
+#     key_file: drone1.key        # optional: its key, when not inside cert_file
+#   topic_prefix: ndmpc           # topics PREFIX/FLEET_ID/status/VEHICLE, .../formation, .../command
+#   status_hz: 1.0                # 0.2..5, wall clock; the status also goes out at once on every
+#                                 # formation or command event. Formation updates and commands
+#                                 # are signed with the peers' key_file (companion/ground_messages.py).

@@ -197,6 +197,11 @@ def fleet(
 @click.option("--loss", type=click.FloatRange(0, 99), default=0.0, show_default=True,
               help="percent of frames the bridge drops (nftables numgen random); needs --netns")  # fmt: skip
 @click.option("--param", "params", multiple=True, help="NAME=VALUE for every SITL vehicle (after the scenario's)")
+@click.option(
+    "--broker", default=None, help="mqtt://HOST:PORT of the ground link's broker (default: start a local one)"
+)
+@click.option("--mqtt-port", type=click.IntRange(1024, 65535), default=14883, show_default=True,
+              help="port of the local broker the launcher starts")  # fmt: skip
 def fleet_run(
     scenario_file,
     out_dir,
@@ -212,6 +217,8 @@ def fleet_run(
     netns_prefix,
     loss,
     params,
+    broker,
+    mqtt_port,
 ) -> None:
     """Fly SCENARIO with the SITL fleet and one `companion` process per vehicle; report into --out."""
     from pathlib import Path
@@ -237,6 +244,8 @@ def fleet_run(
         netns_prefix=netns_prefix,
         loss=loss / 100.0,
         params=_params(params),
+        broker=broker,
+        mqtt_port=mqtt_port,
     )
     try:
         sys.exit(launch(opts))

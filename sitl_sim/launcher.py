@@ -69,6 +69,8 @@ class LaunchOptions:
     netns_prefix: str | None = None  # default: nd + the launcher's pid
     loss: float = 0.0  # probability that the bridge drops a frame (with netns)
     params: dict[str, float] = field(default_factory=dict)  # SITL parameters on top of the scenario's
+    broker: str | None = None  # the MQTT ground link's broker; None: the launcher starts a local one
+    mqtt_port: int = 14883  # the local broker's port (in the ground namespace with --netns)
 
 
 @dataclass
@@ -86,6 +88,7 @@ class RunPlan:
     takeoff_alt: dict[int, float]
     datum: tuple[float, float, float]
     sitl_params: dict[str, float]
+    broker_url: str
     network: NetworkPlan | None = None
 
     def namespace(self, v: int) -> str | None:
@@ -109,6 +112,7 @@ class RunInfo:
     total_wall_s: float | None = None
     landed: bool = False
     network: dict | None = None  # the bridge's frame counters (netns runs)
+    ground_links: dict[str, dict] = field(default_factory=dict)  # the launcher's own MAVLink links
     cpu_s: dict[str, float] = field(default_factory=dict)  # per child process, at the end of the flight
     cpu_window_wall_s: float | None = None  # wall time over which the companions' CPU was spent
     errors: list[str] = field(default_factory=list)
@@ -180,6 +184,7 @@ def prepare(opts: LaunchOptions) -> RunPlan:
             raise LaunchError(f"--netns: {exc}") from None
     elif opts.loss:
         raise LaunchError("--loss needs --netns: loss is injected on the namespaces' bridge")
+    broker_url = opts.broker or f"mqtt://{network.ground_address if network else '127.0.0.1'}:{opts.mqtt_port}"
     configs = {}
     for v in sc.vehicles:
         port = opts.base_port + 10 * (v - 1)
@@ -196,6 +201,7 @@ def prepare(opts: LaunchOptions) -> RunPlan:
                 "key_file": str(key_file),
             },  # fmt: skip
             "autonomy": {"arm_and_takeoff": False},  # the launcher is the ground station
+            "ground": {"broker": broker_url},
             "log": {"dir": str(logs), "level": "info"},
         }
         configs[v] = out / f"vehicle{v}.yaml"
@@ -215,6 +221,7 @@ def prepare(opts: LaunchOptions) -> RunPlan:
         takeoff_alt={v: max(starts[v], MIN_TAKEOFF_M) for v in sc.vehicles},
         datum=(d.lat_deg, d.lon_deg, d.alt_amsl_m),
         sitl_params={**sc.model.sitl_params, **opts.params},
+        broker_url=broker_url,
         network=network,
     )
 
@@ -246,6 +253,7 @@ class Processes:
 
     def __init__(self) -> None:
         self.procs: list[tuple[str, subprocess.Popen, object]] = []
+        self.broker = None  # a sitl_sim.broker.Broker when the launcher runs one
 
     def start(self, name: str, argv: list[str], log_path: Path) -> subprocess.Popen:
         fh = open(log_path, "ab")  # noqa: SIM115  (closed in stop)
@@ -256,6 +264,16 @@ class Processes:
         )  # fmt: skip
         self.procs.append((name, proc, fh))
         return proc
+
+    def adopt_broker(self, broker) -> None:
+        """Start a sitl_sim.broker.Broker and stop it last (companions first, then the SITL)."""
+        broker.start()
+        self.broker = broker
+
+    def stop_broker(self) -> None:
+        if self.broker is not None:
+            self.broker.stop()
+            self.broker = None
 
     def cpu_seconds(self) -> dict[str, float]:
         """CPU time (user + system) each live child has used so far, from /proc."""
@@ -437,6 +455,18 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
         # loopback, the ground station across the bridge.
         argv += ["--netns", plan.network.prefix, "--host", "0.0.0.0"]
     build = asyncio.create_task(asyncio.to_thread(prebuild_solvers, plan))
+    if opts.broker is None:
+        # The fleet's broker for this run (a local mosquitto, else the embedded amqtt), on the
+        # ground station's side of the network like a ground station's own broker.
+        from .broker import Broker, BrokerError
+
+        host = plan.network.ground_address if plan.network else "127.0.0.1"
+        try:
+            # On this thread, not a worker's: the broker's PDEATHSIG follows the thread that started it.
+            procs.adopt_broker(Broker.local(opts.mqtt_port, host=host))
+        except BrokerError as exc:
+            raise LaunchError(f"the MQTT broker did not start: {exc}") from None
+        info.event(f"MQTT broker at {plan.broker_url}")
     sitl = procs.start("sitl", argv, sitl_log)
     info.event("SITL started")
     await _wait_ready(sitl_log, sitl, 60.0)
@@ -522,6 +552,14 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
             ticker.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await ticker
+            info.ground_links = {
+                str(v): {
+                    "rx": sum(n for k, n in link.counters.items() if k.startswith("rx.")),
+                    "lost": link.counters.get("seq.lost", 0),
+                    "reconnects": link.counters.get("link.disconnects", 0),
+                }
+                for v, link in links.items()
+            }
             if live is not None:
                 phase[0] = "done"
                 live.update(status_table(plan, links, tails, phase[0]), refresh=True)
@@ -571,6 +609,7 @@ def launch(opts: LaunchOptions) -> int:
             # Companions first (their flight logs close), then the SITL (its truth log closes).
             procs.stop({n for n, _, _ in procs.procs if n != "sitl"})
             procs.stop()
+            procs.stop_broker()
             if network is not None:
                 with contextlib.suppress(NetnsError):
                     info.network = network.counters()

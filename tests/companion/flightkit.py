@@ -714,9 +714,7 @@ class Flight:
     def wall_cap(self, sim_seconds: float) -> float:
         return sim_seconds / self.speedup * 3.0 + 10.0
 
-    def wait_records(
-        self, vid: int, predicate: Callable[[list[dict]], T], sim_timeout: float, what: str
-    ) -> T:
+    def wait_records(self, vid: int, predicate: Callable[[list[dict]], T], sim_timeout: float, what: str) -> T:
         """Poll vehicle vid's flight log until predicate(records) is truthy; fails (with the
         processes' output) after sim_timeout simulated seconds of ticks or a wall-clock cap."""
         wall_end = time.monotonic() + self.wall_cap(sim_timeout)

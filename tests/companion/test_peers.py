@@ -266,12 +266,27 @@ def test_signed_out_of_range_is_refused(offset, fmt, value):
 def test_encode_refuses_what_decode_would():
     base = packet(horizon=3).__dict__
     cases = {
-        "horizon": [{"horizon": 0, "plan": np.zeros((0, 4))}, {"horizon": 65, "plan": np.zeros((65, 4))},
-                    {"horizon": 4}, {"plan": np.zeros((3, 3))}],
-        "nonfinite": [{"sender_time_s": math.nan}, {"q": np.array([0, 0, math.inf, 0])},
-                      {"plan": np.full((3, 4), 1e39)}, {"ts_s": math.nan}],
-        "range": [{"vehicle_id": 70000}, {"fleet_id": -1}, {"tick": -1}, {"mode": 2**32}, {"health": 0x10000},
-                  {"ts_s": 0.0}, {"q": np.zeros(3)}],
+        "horizon": [
+            {"horizon": 0, "plan": np.zeros((0, 4))},
+            {"horizon": 65, "plan": np.zeros((65, 4))},
+            {"horizon": 4},
+            {"plan": np.zeros((3, 3))},
+        ],
+        "nonfinite": [
+            {"sender_time_s": math.nan},
+            {"q": np.array([0, 0, math.inf, 0])},
+            {"plan": np.full((3, 4), 1e39)},
+            {"ts_s": math.nan},
+        ],
+        "range": [
+            {"vehicle_id": 70000},
+            {"fleet_id": -1},
+            {"tick": -1},
+            {"mode": 2**32},
+            {"health": 0x10000},
+            {"ts_s": 0.0},
+            {"q": np.zeros(3)},
+        ],
     }
     for reason, changes in cases.items():
         for change in changes:
@@ -492,8 +507,16 @@ async def test_a_peer_in_another_process():
     n = 30
     async with open_peers(1, group, port, ids=(1, 3)) as a:
         proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-c", CHILD, group, str(port), KEY.hex(), str(n),
-            cwd=ROOT, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+            sys.executable,
+            "-c",
+            CHILD,
+            group,
+            str(port),
+            KEY.hex(),
+            str(n),
+            cwd=ROOT,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
         )
         try:
             got: list[PeerPacket] = []
@@ -589,8 +612,9 @@ async def test_fuzz_garbage_among_valid_packets():
                 if i % 25 == 24:  # let the receiver drain before the kernel buffer could fill
                     await until(lambda n=sent_to_a: a.counters["received"] == n)
             await until(lambda: a.counters["received"] == sent_to_a)
-            await until(lambda: sum(a.table.counters.values()) + sum(a.counters[r] for r in DECODE_REASONS)
-                        == sent_to_a)
+            await until(
+                lambda: sum(a.table.counters.values()) + sum(a.counters[r] for r in DECODE_REASONS) == sent_to_a
+            )
         await asyncio.wait_for(consumer, 2.0)
     finally:
         raw.close()

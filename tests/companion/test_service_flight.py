@@ -411,8 +411,8 @@ def test_mavlink_link_cut_and_restored(fly):
     # neighbour_margin_mps per second: the leader may give way a little, by design.
     f.wait_settled([lead], 0.25, 3, 30.0)
     lead_recs = between(f.records(lead), t_pause, math.inf)
-    assert all(r["commanding"] and r["status"] == "ok" and r["formation_error_m"] < 1.5 for r in lead_recs), (
-        lines(lead_recs, t_pause)
+    assert all(r["commanding"] and r["status"] == "ok" and r["formation_error_m"] < 1.5 for r in lead_recs), lines(
+        lead_recs, t_pause
     )
 
     # link_alive false "within ~1 s (sim)": link_timeout_s of vehicle time, plus one tick of granularity

@@ -382,7 +382,6 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Itera
     setattr(item, f"rep_{report.when}", report)
 
 
-
 MavFactory = Callable[..., MavClient]
 
 

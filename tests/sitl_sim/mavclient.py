@@ -239,9 +239,7 @@ class MavClient:
         wall_timeout: float = 3.0,
     ) -> Message:  # fmt: skip
         mark = self.mark()
-        self.mav.command_int_send(
-            self.target_system, self.target_component, frame, command, 0, 0, *params, x, y, z
-        )
+        self.mav.command_int_send(self.target_system, self.target_component, frame, command, 0, 0, *params, x, y, z)
         return self.wait_message(
             "COMMAND_ACK", lambda m: m.command == command, after=mark, sim_timeout=1e9, wall_timeout=wall_timeout
         )

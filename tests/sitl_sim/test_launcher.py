@@ -21,6 +21,7 @@ from launchkit import sitl_sim as _sitl_sim
 REPO = Path(__file__).resolve().parents[2]
 BASE_PORT = 15300  # + 10 * (61 - 1) = 15900, + 10 * (62 - 1) = 15910
 PEER_PORT = 15992
+MQTT_PORT = 15499  # the launcher's own broker (the MQTT test range 15450-15499)
 
 pytestmark = pytest.mark.integration
 
@@ -46,7 +47,7 @@ def test_fleet_run_flies_and_reports(tmp_path: Path) -> None:
     out = tmp_path / "run"
     argv = _sitl_sim() + [
         "fleet", "run", str(scenario), "--out", str(out), "--speedup", "4",
-        "--base-port", str(BASE_PORT), "--peer-port", str(PEER_PORT), "--no-live",
+        "--base-port", str(BASE_PORT), "--peer-port", str(PEER_PORT), "--mqtt-port", str(MQTT_PORT), "--no-live",
     ]  # fmt: skip
     t0 = time.monotonic()
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=200, cwd=tmp_path)
@@ -69,6 +70,8 @@ def test_fleet_run_flies_and_reports(tmp_path: Path) -> None:
     fleet = yaml.safe_load((out / "fleet.yaml").read_text())
     assert fleet["reference"]["start_at_unix"] == m["start_at_unix"]
     assert "# Flight report" in (out / "report.md").read_text()
+    for v in (61, 62):  # the broker the launcher brought: every companion's ground link reached it
+        assert "ground link connected to mqtt://127.0.0.1:15499" in (out / "logs" / f"companion{v}.log").read_text()
     assert took < 150, f"took {took:.0f} s"
     deadline = time.monotonic() + 5.0
     while (left := _ours(tmp_path)) and time.monotonic() < deadline:

@@ -70,8 +70,10 @@ def test_mavproxy_reads_parameters_arms_takes_off_and_lands(
     # MAVProxy's own stream request reaches us on its --out: wait for the warm-up there
     needed = SENSOR_AHRS | SENSOR_PREARM
     watch.wait_for(
-        lambda: "SYS_STATUS" in watch.latest and watch.latest["SYS_STATUS"].onboard_control_sensors_health & needed
-        == needed,
+        lambda: (
+            "SYS_STATUS" in watch.latest
+            and watch.latest["SYS_STATUS"].onboard_control_sensors_health & needed == needed
+        ),
         20.0,
         "the warm-up (SYS_STATUS via MAVProxy)",
     )

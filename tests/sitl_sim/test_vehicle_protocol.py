@@ -374,9 +374,7 @@ def _all_params(client: MavClient) -> list[Message]:
     return client.since(mark, "PARAM_VALUE")
 
 
-def test_param_request_list_returns_every_parameter_with_count_and_index(
-    sitl: VehicleFactory, mav: MavFactory
-) -> None:
+def test_param_request_list_returns_every_parameter_with_count_and_index(sitl: VehicleFactory, mav: MavFactory) -> None:
     vehicle = sitl(speedup=4, sysid=7, params={"SIM_EKF_WARMUP": 30.0, "GUID_TIMEOUT": 2.5})
     client = mav(vehicle)
     client.set_message_interval(M.MAVLINK_MSG_ID_SYSTEM_TIME, 10)

@@ -91,7 +91,7 @@ class FormationAgent:
         flown (unless `catch_up`: a companion that (re)starts adopts what the fleet already
         flies) and than the last scheduled one, and has a version above all before it."""
         check_same_tree(self.fleet.formation, formation)
-        formation.check_spacing(self.base_radius)
+        formation.check_spacing(self.fleet.controller.spacing_radius())
         if not catch_up and self._last_tick is not None and apply_tick <= self._last_tick:
             raise FormationError(f"tick {apply_tick} has passed (now at tick {self._last_tick})")
         if self._pushed and (version <= self._pushed[-1][1] or apply_tick <= self._pushed[-1][0]):
@@ -197,7 +197,7 @@ class FormationAgent:
             bc = align(pv.packet, k, self.p)
             if bc is None:
                 continue
-            r0 = right_of_way_radius(self.me, v, self.base_radius, self.fleet.controller.safe_distance)
+            r0 = right_of_way_radius(self.me, v, self.base_radius)
             radius = neighbour_radius(r0, pv.age_s, self.ts, fs.neighbour_margin_mps)
             neighbours.append(Neighbour(bc, radius))
             ages[v] = pv.age_s

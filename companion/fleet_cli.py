@@ -263,7 +263,7 @@ def load_formation_file(path: Path, fleet) -> object:
         model = validate_mapping(FormationModel, data, str(path), ScenarioError)
         formation = model.build()
         check_same_tree(fleet.formation, formation)
-        formation.check_spacing(fleet.controller.base_radius())
+        formation.check_spacing(fleet.controller.spacing_radius())
     except ScenarioError as exc:
         raise GroundCliError(f"formation refused: {exc}", 2) from None
     except FormationError as exc:

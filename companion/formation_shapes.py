@@ -242,7 +242,7 @@ class Rules:
     """What a formation must keep to: the controller's collision radius and the geofence."""
 
     safe_distance: float
-    radius: float  # safe distance plus the controller's margin: ControllerConfig.base_radius()
+    radius: float  # safe distance, the margin and the give-way margin: ControllerConfig.spacing_radius()
     fence_radius: float
     min_alt: float
     max_alt: float
@@ -254,7 +254,7 @@ class Rules:
         fence = GeofenceConfig()
         return cls(
             safe_distance=controller.safe_distance,
-            radius=controller.base_radius(),
+            radius=controller.spacing_radius(),
             fence_radius=fence.radius_m,
             min_alt=fence.min_alt_m,
             max_alt=fence.max_alt_m,
@@ -406,7 +406,7 @@ def spacing_problems(placed: Mapping[int, Sequence[float]], rules: Rules) -> lis
         if dist < rules.radius:
             out.append(
                 f"vehicles {a} and {b} are {dist:.2f} m apart (horizontally), less than {rules.radius:.2f} m "
-                f"(safe distance {rules.safe_distance:g} m plus the controller's margin {margin:.2f} m)"
+                f"(safe distance {rules.safe_distance:g} m plus the controller's margins {margin:.2f} m)"
             )
     return out
 

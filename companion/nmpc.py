@@ -45,6 +45,9 @@ class Limits:
     def du_max(self, ts: float) -> np.ndarray:
         return np.asarray(self.acceleration, dtype=float) * ts * ts
 
+# The extra radius the vehicle that gives way keeps (companion/safety.py: right_of_way_radius).
+YIELD_MARGIN_M = 0.5
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -59,6 +62,11 @@ class ControllerConfig:
         """d plus what another vehicle's speed can change within one step (NDMPC.md)."""
         a = np.asarray(self.limits.acceleration)
         return self.safe_distance + float(np.hypot(a[0], a[1])) * self.ts * self.ts
+
+    def spacing_radius(self) -> float:
+        """How far apart two vehicles of a formation must be: the radius the one that gives
+        way keeps (safety.right_of_way_radius), so a formation never holds a vehicle inside it."""
+        return self.base_radius() + YIELD_MARGIN_M
 
 
 @dataclass(frozen=True)

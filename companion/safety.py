@@ -15,6 +15,7 @@ import numpy as np
 from .config import GeofenceConfig, LeaderLost, LimitsConfig
 from .formation import VIRTUAL_LEADER, Formation
 from .geometry import offset_to_dbar
+from .nmpc import YIELD_MARGIN_M
 
 
 @dataclass(frozen=True)
@@ -70,15 +71,15 @@ def geofence(q: np.ndarray, fence: GeofenceConfig, airborne: bool) -> tuple[Fenc
     return FenceState.INSIDE, ""
 
 
-def right_of_way_radius(me: int, other: int, base_radius: float, safe_distance: float) -> float:
-    """The radius `me` keeps from `other`'s broadcast plan. The lower id has the right of way:
-    the higher id keeps the full margin from it, the lower id only the bare safe distance from
-    the higher one (a backstop). When both dodge each other's last plan, a symmetric
-    encounter (two wings swapping sides) makes both dodge the same way, step after step;
-    with one of them yielding, the one that yields plans against a plan that will not move
-    because of it. Measured offline on configs/v_line_v_wind.yaml: the closest pair went
-    from 0.10 m to 0.76 m."""
-    return base_radius if other < me else safe_distance
+def right_of_way_radius(me: int, other: int, base_radius: float) -> float:
+    """The radius `me` keeps from `other`'s broadcast plan: the lower id has the right of way,
+    the higher id gives way by keeping YIELD_MARGIN_M more. With equal radii a symmetric
+    encounter (two wings swapping sides) makes both dodge the same way, step after step, on
+    each other's last plan, and they meet; unequal ones break the symmetry while both still
+    keep the full margin. Measured offline, two wings crossing with the paper's Ts = 1 s
+    bounds: the closest pair 0.09 m with equal radii, 0.69 m when the lower id kept only the
+    bare safe distance, 1.10 m with this rule (paper_v5: 1.10, 1.04, 1.36 m)."""
+    return base_radius if other > me else base_radius + YIELD_MARGIN_M
 
 
 def neighbour_radius(base_radius: float, age_s: float, ts: float, margin_mps: float) -> float:

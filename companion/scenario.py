@@ -178,7 +178,7 @@ class Scenario:
             collision=model.collision.form,
         )
         self._ref_cache = [model.reference.start.q()]
-        radius = self.controller.base_radius()
+        radius = self.controller.spacing_radius()
         try:
             self.formation.check_spacing(radius)
         except FormationError as exc:

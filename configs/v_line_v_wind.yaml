@@ -1,27 +1,26 @@
 # A formation change in flight with two branches of the leader tree crossing, in wind.
 #
 # The wing tree: V1 follows V0; the left wing V2 -> V4 and the right wing V3 -> V5 are each a
-# chain from V1. At step 400 (40 s) the V becomes a line abreast with the wings swapped (the left
+# chain from V1. At step 40 the V becomes a line abreast with the wings swapped (the left
 # wing lines up on the right and the right wing on the left), so V2/V4 and V3/V5 must pass
-# through each other's paths; at step 900 (90 s) the line becomes the V again and they cross back.
+# through each other's paths; at step 90 the line becomes the V again and they cross back.
 # The tree stays the same (a change in flight moves offsets, not who follows whom).
 #
-# The 10 Hz controller (Ts = 0.1 s, p = 30, the bounds of configs/paper_v5_10hz.yaml): with the
-# paper's 0.25 m/s^2 at Ts = 1 s and a 3-step horizon, a vehicle that sees the crossing
-# coming cannot stop within its horizon (measured offline: 0.67 m between V2 and V3 even
-# with the right-of-way rule of companion/safety.py; 0.76 m here).
+# Both wings keep the full collision margin from each other; the higher id gives way by 0.5 m
+# more (companion/safety.py: right_of_way_radius). With equal radii the two wings, meeting
+# head-on on the centre line, dodge the same way and pass 0.11 m apart (measured offline).
 #
 # Wind (SITL only): 3 m/s mean from the north-west with 1 m/s gusts; the offline simulator
 # and real vehicles ignore sitl_params.
 name: v_line_v_wind
-description: V -> line with crossing wings -> V, 5 vehicles, wind 3 m/s, 10 Hz controller
-ts_s: 0.1
-steps: 1500
-horizon: 30
+description: V -> line with crossing wings -> V, 5 vehicles, wind 3 m/s, the paper's controller
+ts_s: 1.0
+steps: 150
+horizon: 3
 weights: {rho: [10, 10, 10, 200], mu: 0.5, sigma: 1.0, lambda: 0.4}
 limits:
-  velocity: {vx: 2.5, vy: 2.5, vz: 2.5, yaw_rate: 0.5}
-  acceleration: {vx: 1.0, vy: 1.0, vz: 1.0, yaw_rate: 0.5}
+  velocity: {vx: 2.5, vy: 2.5, vz: 2.5, yaw_rate: 0.075}
+  acceleration: {vx: 0.25, vy: 0.25, vz: 0.25, yaw_rate: 0.005}
 collision: {form: soft, safe_distance_m: 0.75}
 reference:
   start: {x: 0, y: 0, z: 4, heading_deg: 0}
@@ -34,7 +33,7 @@ formation:
     - {id: 4, leader: 2, forward: -2.5, right: -2.5}
     - {id: 5, leader: 3, forward: -2.5, right: 2.5}
 formation_changes:
-  - at_step: 400
+  - at_step: 40
     formation:
       vehicles:
         - {id: 1, leader: 0}
@@ -42,7 +41,7 @@ formation_changes:
         - {id: 3, leader: 1, right: -2.5}
         - {id: 4, leader: 2, right: 2.5}
         - {id: 5, leader: 3, right: -2.5}
-  - at_step: 900
+  - at_step: 90
     formation:
       vehicles:
         - {id: 1, leader: 0}

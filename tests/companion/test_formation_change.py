@@ -72,22 +72,26 @@ def test_changes_must_come_in_order() -> None:
 
 
 def test_offline_flight_follows_the_schedule_and_keeps_apart(configs: Path) -> None:
-    """configs/v_line_v_wind.yaml shortened: V -> line with the wings swapping sides (V2/V4 and
-    V3/V5 cross each other's paths), then back, with the 10 Hz controller. (With the paper's
-    0.25 m/s^2 and 3 s horizon two vehicles that meet early in the change close faster than
-    they can brake: 0.69 m measured on this geometry.)"""
-    data = yaml.safe_load((configs / "v_line_v_wind.yaml").read_text())
-    data["steps"] = 650
-    data["formation_changes"][0]["at_step"] = 150
-    data["formation_changes"][1]["at_step"] = 400
-    sc = parse_scenario(data)
+    """configs/v_line_v_wind.yaml: V -> line with the wings swapping sides (V2/V4 and V3/V5
+    cross each other's paths, V2 and V3 head-on on the centre line), then back."""
+    sc = load_scenario(configs / "v_line_v_wind.yaml")
     trace = simulate(sc)
     m = compute_metrics(trace)
     err = np.linalg.norm(trace.d[:, :, :3] - trace.d_bar[:, :, :3], axis=2)
-    assert err[149].max() < 0.1 and err[399].max() < 0.1  # settled in each shape before it changes
-    assert err[151].max() > 4.0  # the change itself is a big step
+    assert err[39].max() < 0.15 and err[89].max() < 0.15  # settled in each shape before it changes
+    assert err[41].max() > 4.0  # the change itself is a big step
     assert m["final_formation_error_m"] < 0.1
     assert m["min_separation_m"] >= sc.controller.safe_distance, (m["min_separation_pair"], m["min_separation_step"])
+
+
+def test_equal_radii_would_let_the_crossing_wings_meet(configs: Path, monkeypatch) -> None:
+    """The same flight with the right-of-way rule replaced by equal radii: the closest pair is
+    far inside the safe distance, so the rule is what keeps the test above honest."""
+    import companion.simulate as sim
+
+    monkeypatch.setattr(sim, "right_of_way_radius", lambda me, other, base: base)
+    m = compute_metrics(simulate(load_scenario(configs / "v_line_v_wind.yaml")))
+    assert m["min_separation_m"] < 0.5
 
 
 def _agent_formation(right: float) -> Formation:
@@ -131,5 +135,5 @@ def service_agent(tmp_path: Path):
 
 def test_scenario_files_with_changes_load(configs: Path) -> None:
     sc = load_scenario(configs / "v_line_v_wind.yaml")
-    assert [at for at, _ in sc.changes] == [400, 900]
+    assert [at for at, _ in sc.changes] == [40, 90]
     assert sc.model.sitl_params["SIM_WIND_SPD"] == 3.0

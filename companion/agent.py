@@ -16,7 +16,17 @@ from .config import VehicleConfig
 from .formation import VIRTUAL_LEADER, Formation, FormationError, check_same_tree
 from .geometry import formation_vector, rollout, step
 from .nmpc import AgentController, Broadcast, Fallback, Neighbour, NmpcResult
-from .safety import FenceState, Setpoint, choose_leader, clamp, geofence, neighbour_radius, right_of_way_radius
+from .safety import (
+    FenceState,
+    Setpoint,
+    choose_leader,
+    clamp,
+    closing_speed,
+    geofence,
+    neighbour_radius,
+    right_of_way_radius,
+    tracking_margin,
+)
 from .state import Health, PeerPacket, VehicleState
 
 
@@ -57,6 +67,13 @@ def align(packet: PeerPacket, k: int, p: int) -> Broadcast | None:
     return Broadcast(q, held[late : late + p])
 
 
+def _velocity_enu(bc: Broadcast, ts: float) -> np.ndarray:
+    """A neighbour's horizontal velocity now, from the first input of the plan it broadcast."""
+    u, psi = bc.plan[0], bc.q[3]
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]]) / ts
+
+
 def body_input(vel_enu: np.ndarray, psi: float, ts: float) -> np.ndarray:
     """A measured velocity as the law's normalised body input (yaw rate unknown: 0)."""
     c, s = math.cos(psi), math.sin(psi)
@@ -78,6 +95,7 @@ class FormationAgent:
         self._mem = _Memory()
         self._k0: int | None = None  # V0's start tick
         self.base_radius = law.base_radius()
+        self._accel_xy = float(np.hypot(*law.limits.acceleration[:2]))
         self._pushed: list[tuple[int, int, Formation]] = []  # (apply tick, version, formation), by tick
         self._last_tick: int | None = None
         self.ground_hold: str | None = None  # a ground station's "hold": brake and hover until resumed
@@ -197,8 +215,10 @@ class FormationAgent:
             bc = align(pv.packet, k, self.p)
             if bc is None:
                 continue
+            closing = closing_speed(own.q, own.vel_enu, step(bc.q, bc.plan[0]), _velocity_enu(bc, self.ts))
             r0 = right_of_way_radius(self.me, v, self.base_radius)
-            radius = neighbour_radius(r0, pv.age_s, self.ts, fs.neighbour_margin_mps)
+            r0 += tracking_margin(closing, fs.tracking_margin_m, fs.tracking_lag_s)
+            radius = neighbour_radius(r0, pv.age_s, self.ts, fs.neighbour_margin_mps, self._accel_xy)
             neighbours.append(Neighbour(bc, radius))
             ages[v] = pv.age_s
         deadline = fs.solver_deadline_fraction * self.ts

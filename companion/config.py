@@ -98,7 +98,14 @@ class LeaderLost(StrEnum):
 class FailsafeConfig(_Strict):
     leader_grace_ticks: Annotated[int, Field(ge=0, le=50)] = 3
     leader_lost: LeaderLost = LeaderLost.HOLD
-    neighbour_margin_mps: Annotated[float, Field(ge=0)] = 2.0  # radius grows by this per second of age
+    # beyond the plan-deviation bound (safety.neighbour_radius), radius growth per second of age
+    neighbour_margin_mps: Annotated[float, Field(ge=0)] = 0.3
+    # added to every collision radius in flight: how far the autopilot's velocity tracking (its
+    # lag behind a new setpoint) can put a vehicle off the plan the law assumes it flies
+    tracking_margin_m: Annotated[float, Field(ge=0, le=5)] = 0.3
+    # the autopilot's velocity response time: a vehicle closing in on another at v is up to
+    # v * tracking_lag_s nearer than the law's model puts it (ArduCopter: ~0.7 s to 63 %)
+    tracking_lag_s: Annotated[float, Field(ge=0, le=5)] = 0.7
     neighbour_drop_s: Pos = 3.0
     solver_deadline_fraction: Annotated[float, Field(gt=0, le=0.9)] = 0.5  # of Ts
 

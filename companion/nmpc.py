@@ -45,6 +45,7 @@ class Limits:
     def du_max(self, ts: float) -> np.ndarray:
         return np.asarray(self.acceleration, dtype=float) * ts * ts
 
+
 # The extra radius the vehicle that gives way keeps (companion/safety.py: right_of_way_radius).
 YIELD_MARGIN_M = 0.5
 

@@ -82,11 +82,30 @@ def right_of_way_radius(me: int, other: int, base_radius: float) -> float:
     return base_radius if other > me else base_radius + YIELD_MARGIN_M
 
 
-def neighbour_radius(base_radius: float, age_s: float, ts: float, margin_mps: float) -> float:
-    """Data one tick old is what the law expects (tau = 1); every second older widens the
-    radius by what the neighbour could have moved meanwhile."""
-    extra_age = max(age_s - ts, 0.0)
-    return base_radius + margin_mps * extra_age
+def closing_speed(p_own, v_own, p_other, v_other) -> float:
+    """How fast two vehicles approach each other in the horizontal plane (m/s, 0 when not)."""
+    dp = np.asarray(p_other[:2], dtype=float) - np.asarray(p_own[:2], dtype=float)
+    dv = np.asarray(v_other[:2], dtype=float) - np.asarray(v_own[:2], dtype=float)
+    dist = float(np.hypot(*dp))
+    return max(0.0, -float(dp @ dv) / dist) if dist > 1e-6 else 0.0
+
+
+def tracking_margin(closing_mps: float, margin_m: float, lag_s: float) -> float:
+    """What the autopilot's velocity tracking costs a collision radius: the law moves a vehicle
+    as if each new setpoint held at once, the autopilot reaches it lag_s later, so a vehicle
+    closing in at v is up to v * lag_s nearer than the plan says; margin_m covers the rest
+    (position hold error, GPS)."""
+    return margin_m + lag_s * closing_mps
+
+
+def neighbour_radius(base_radius: float, age_s: float, ts: float, margin_mps: float, accel_xy: float) -> float:
+    """Data one tick old is what the law expects (tau = 1): base_radius holds the margin for a
+    neighbour that changes its plan within one step. Older data (a lost packet: the plan is
+    rolled forward, agent.align) widens it by accel_xy * age^2 / 2, how far a neighbour that
+    keeps its acceleration bounds can stray from the plan it sent, plus margin_mps per second
+    for what the bounds do not cover (gusts, a vehicle that left the formation)."""
+    age = max(age_s, ts)
+    return base_radius + 0.5 * accel_xy * (age * age - ts * ts) + margin_mps * (age - ts)
 
 
 @dataclass(frozen=True)

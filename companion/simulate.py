@@ -94,9 +94,7 @@ def simulate(
             lead = form.leader_of(v)
             leader_bc = ref_bc if lead == VIRTUAL_LEADER else inbox[lead]
             others = (
-                [Neighbour(inbox[o], right_of_way_radius(v, o, radius)) for o in ids if o != v]
-                if collision
-                else []
+                [Neighbour(inbox[o], right_of_way_radius(v, o, radius)) for o in ids if o != v] if collision else []
             )
             agents[v].set_d_bar(form_k.d_bar(v))
             res: NmpcResult = agents[v].solve(

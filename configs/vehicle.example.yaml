@@ -31,7 +31,10 @@ geofence:                         # a cylinder around the datum; outside: brake 
 failsafe:
   leader_grace_ticks: 3           # predict a silent leader from its last plan this many ticks
   leader_lost: hold               # hold | follow_leaders_leader (composed offset; never an unconfigured vehicle)
-  neighbour_margin_mps: 2.0       # a neighbour's safety radius grows by this per second of data age
+  neighbour_margin_mps: 0.3       # a neighbour's radius grows with its data's age: by a_max * age^2 / 2 (how far
+                                  # it can stray from the plan it sent) plus this per second
+  tracking_margin_m: 0.3          # added to every collision radius in flight (position hold error, GPS)
+  tracking_lag_s: 0.7             # plus this times the speed at which two vehicles close in: the autopilot's lag
   neighbour_drop_s: 3.0           # then it is dropped from the collision set
   solver_deadline_fraction: 0.5   # of Ts; past it the solve is a fallback
 

@@ -41,6 +41,7 @@ ARDUPILOT_LAND = 9
 GCS_SYSID = 255
 GCS_COMPID = 190
 MIN_TAKEOFF_M = 1.5
+COMPANION_START_WALL_S = 3.0  # wall s a companion process takes to start ticking (imports, solver load)
 MODE_NAMES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND", 17: "BRAKE"}
 GCS_STREAMS = {33: 10.0, 30: 5.0, 1: 2.0, 2: 2.0, 245: 2.0}  # GPI, ATTITUDE, SYS_STATUS, SYSTEM_TIME, EXT_SYS_STATE
 
@@ -382,17 +383,43 @@ async def _wait_ready(path: Path, proc: subprocess.Popen, timeout: float) -> Non
 async def _wait_for(cond, clock, sim_s: float, what: str, procs: Processes) -> None:
     """Poll cond() until true, or sim_s of the vehicle's time (wall when it has none) pass."""
     t_wall = time.monotonic()
-    t_ap = clock.now() if clock.valid else None
+    base = (clock.source, clock.epoch)
+    t_ap = last = clock.now() if clock.valid else None
+    waited_before = 0.0  # under an earlier time base (boot time before GPS time arrived, a reboot)
     while not cond():
         dead = procs.dead()
         if dead:
             raise LaunchError(f"{what}: process exited: {dead}")
-        waited = (clock.now() - t_ap) if (t_ap is not None and clock.valid) else (time.monotonic() - t_wall)
-        if waited > sim_s:
-            raise LaunchError(f"{what}: not within {sim_s:.0f} s")
+        if clock.valid and (clock.source, clock.epoch) != base:
+            if t_ap is not None and last is not None:
+                waited_before += max(0.0, last - t_ap)
+            base, t_ap = (clock.source, clock.epoch), clock.now()
         if t_ap is None and clock.valid:
             t_ap = clock.now()
+        last = clock.now() if clock.valid else last
+        waited = (last - t_ap) if t_ap is not None and last is not None else (time.monotonic() - t_wall)
+        if waited_before + waited > sim_s:
+            raise LaunchError(f"{what}: not within {sim_s:.0f} s")
         await asyncio.sleep(0.1)
+
+
+async def _ground_link(stack: contextlib.AsyncExitStack, plan: RunPlan, v: int, attempts: int = 5):
+    """The ground station's MAVLink link to vehicle v, entered on `stack`. A lossy bridge drops
+    SYNs and ARP requests too: TCP's own retries need a long timeout, and an unanswered ARP
+    (host unreachable) another attempt."""
+    from companion.mavlink_link import MavlinkLink
+
+    for attempt in range(attempts):
+        link = MavlinkLink(f"tcp:{plan.sitl_address(v)}:{5760 + 10 * v}", v, plan.datum, own_sysid=GCS_SYSID,
+                           compid=GCS_COMPID, streams=GCS_STREAMS, connect_timeout=15.0,
+                           command_timeout=3.0 if plan.network else 1.0)  # fmt: skip
+        try:
+            return await stack.enter_async_context(link)
+        except LinkError:
+            if attempt == attempts - 1:
+                raise
+            await asyncio.sleep(1.0)
+    raise AssertionError("unreachable")
 
 
 async def _takeoff(v: int, link, alt: float, opts: LaunchOptions, procs: Processes, info: RunInfo) -> None:
@@ -477,10 +504,7 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
     async with contextlib.AsyncExitStack() as stack:
         links: dict[int, MavlinkLink] = {}
         for v in plan.vehicles:
-            # A lossy bridge drops SYNs too: TCP's own retries (1 s, 3 s, ...) need the long timeout.
-            link = MavlinkLink(f"tcp:{plan.sitl_address(v)}:{5760 + 10 * v}", v, plan.datum, own_sysid=GCS_SYSID,
-                               compid=GCS_COMPID, streams=GCS_STREAMS, connect_timeout=15.0)  # fmt: skip
-            links[v] = await stack.enter_async_context(link)
+            links[v] = await _ground_link(stack, plan, v)
         live = (
             stack.enter_context(
                 Live(
@@ -511,7 +535,11 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
             await build  # the solvers are in the cache before any companion starts
             clock = links[plan.vehicles[0]].clock
             await _wait_for(lambda: clock.valid and clock.source == "gps", clock, 30.0, "GPS time", procs)
-            k0 = math.ceil((clock.now() + opts.lead_s) / plan.ts)
+            # The companions start only now: give them their start-up (a second or two of wall
+            # time, whatever the speedup) before V0 moves, so that their first ticks, flown before
+            # every peer has been heard from, stay out of the flight window.
+            lead = opts.lead_s + COMPANION_START_WALL_S * opts.speedup
+            k0 = math.ceil((clock.now() + lead) / plan.ts)
             info.k0 = k0
             info.start_at_unix = k0 * plan.ts
             info.end_at_unix = (k0 + plan.steps) * plan.ts

@@ -121,7 +121,8 @@ def _fly(tmp_path: Path, prefix: str, loss_pct: int) -> dict:
 
 def _errors(out: Path) -> np.ndarray:
     """(K+1, N) formation error of every vehicle at every step, from trajectories.csv."""
-    rows = list(csv.DictReader(open(out / "trajectories.csv", newline="")))
+    with open(out / "trajectories.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
     ids = sorted({int(r["vehicle"]) for r in rows})
     err = np.zeros((max(int(r["k"]) for r in rows) + 1, len(ids)))
     for r in rows:

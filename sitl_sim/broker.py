@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import ctypes
 import os
 import shutil
 import signal
@@ -34,6 +33,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from .procs import pdeathsig, stop_group
 
 KINDS = ("auto", "mosquitto", "amqtt")
 READY_TIMEOUT_S = 10.0
@@ -76,11 +77,6 @@ def mosquitto_config(host: str, port: int) -> str:
             "",
         ]
     )
-
-
-def _pdeathsig() -> None:  # in the child, before exec: it dies with its parent
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def port_accepts(host: str, port: int, timeout: float = 0.2) -> bool:
@@ -157,7 +153,7 @@ class Broker:
                 stdout=log_fh,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
-                preexec_fn=_pdeathsig,
+                preexec_fn=pdeathsig,
                 env=env,
             )
         deadline = time.monotonic() + self.ready_timeout
@@ -183,19 +179,7 @@ class Broker:
 
     def stop(self) -> int | None:
         """SIGTERM, a wait, SIGKILL of the group; the temporary folder goes. The exit code, None if killed."""
-        rc = None
-        proc = self.proc
-        if proc is not None:
-            if proc.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGTERM)
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    proc.wait(STOP_TIMEOUT_S)
-            rc = proc.poll()
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.wait(STOP_TIMEOUT_S)
+        rc = None if self.proc is None else stop_group(self.proc, STOP_TIMEOUT_S)
         if self._dir is not None:
             shutil.rmtree(self._dir, ignore_errors=True)
             self._dir = None

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ctypes
 import json
 import math
 import os
@@ -35,6 +34,7 @@ import yaml
 from companion.mavlink_link import LinkError
 
 from .netns import FleetNetwork, NetnsError, NetworkPlan, inside
+from .procs import pdeathsig
 
 ARDUPILOT_GUIDED = 4
 ARDUPILOT_LAND = 9
@@ -244,9 +244,6 @@ def prebuild_solvers(plan: RunPlan) -> None:
 
 
 # ---------------------------------------------------------------------------------- processes
-def _pdeathsig() -> None:  # in the child, before exec
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 class Processes:
@@ -261,7 +258,7 @@ class Processes:
         env = dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1")
         proc = subprocess.Popen(
             argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
-            preexec_fn=_pdeathsig, env=env,
+            preexec_fn=pdeathsig, env=env,
         )  # fmt: skip
         self.procs.append((name, proc, fh))
         return proc
@@ -655,10 +652,13 @@ def launch(opts: LaunchOptions) -> int:
             speedup=opts.speedup,
         )  # fmt: skip
     except FlightReportError as exc:
-        print(f"sitl-sim fleet run: no report: {exc}", file=sys.stderr)
-        return code or 1
+        metrics = None
+        no_report = str(exc)
     for err in info.errors:
         print(f"sitl-sim fleet run: {err}", file=sys.stderr)
+    if metrics is None:
+        print(f"sitl-sim fleet run: no report: {no_report}", file=sys.stderr)
+        return code or 1
     print(
         f"{metrics['vehicles']} vehicles, {metrics['steps']} steps: final formation error "
         f"{metrics['final_formation_error_m']:.3f} m, min separation {metrics['min_separation_m']:.3f} m (truth), "

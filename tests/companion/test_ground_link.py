@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import fcntl
 import json
 import math
 import os
@@ -27,7 +26,6 @@ import re
 import selectors
 import socket
 import subprocess
-import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -38,6 +36,7 @@ from unittest import mock
 import flightkit
 import numpy as np
 import pytest
+from brokerports import tcp_ports
 from flightkit import COMPANION, Flight, counters_of, short, write_yaml
 
 from companion.geometry import offset_to_dbar
@@ -54,50 +53,11 @@ from sitl_sim.broker import Broker
 FIRST_ID = 85
 UDP_BASE = 15350
 PEER_PORT = 15399
-BROKER_PORTS = range(15450, 15500)
 SPEEDUP = 3.0
-LOCK_DIR = Path(tempfile.gettempdir())
 SETTLE_SIM_S = 120.0
 
 
 # ----------------------------------------------------------------------------- ports and a TCP relay
-
-
-def _tcp_free(port: int) -> bool:
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-@contextlib.contextmanager
-def tcp_ports(n: int) -> Iterator[list[int]]:
-    """n ports of BROKER_PORTS, each free and locked for this process until the end of the block."""
-    fds, ports = [], []
-    try:
-        for port in BROKER_PORTS:
-            if len(ports) == n:
-                break
-            fd = os.open(LOCK_DIR / f"ndmpc-test-broker-{port}.lock", os.O_CREAT | os.O_RDWR, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                os.close(fd)
-                continue
-            if not _tcp_free(port):
-                os.close(fd)
-                continue
-            fds.append(fd)
-            ports.append(port)
-        if len(ports) < n:
-            pytest.fail(f"no {n} free TCP ports in {BROKER_PORTS.start}..{BROKER_PORTS.stop - 1}")
-        yield ports
-    finally:
-        for fd in fds:
-            os.close(fd)
 
 
 class TcpRelay:

@@ -22,7 +22,6 @@ import fcntl
 import itertools
 import os
 import re
-import signal
 import socket
 import subprocess
 import sys
@@ -38,6 +37,8 @@ import pytest
 os.environ["MAVLINK20"] = "1"  # before any import of pymavlink.mavutil in this process
 
 from mavclient import MavClient  # noqa: E402  (needs MAVLINK20 first)
+
+from sitl_sim.procs import stop_group  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 VENV_BIN = ROOT / ".venv" / "bin"
@@ -158,20 +159,8 @@ class OutputReader:
 
 
 def _stop_group(proc: subprocess.Popen, timeout: float = STOP_TIMEOUT_S) -> int | None:
-    """SIGTERM the process, wait, then SIGKILL its whole process group (it leads its own session)."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout)
-    rc = proc.poll()
     # Children that ignore SIGTERM (MAVProxy can leave one) go with the group either way.
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(proc.pid, signal.SIGKILL)
-    if rc is None:
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout)
-    return rc
+    return stop_group(proc, timeout)
 
 
 @dataclass

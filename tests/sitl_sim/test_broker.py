@@ -8,8 +8,6 @@ subscribes through the broker it started: a live message, a retained one, a last
 from __future__ import annotations
 
 import asyncio
-import fcntl
-import os
 import socket
 import tempfile
 from collections.abc import Iterator
@@ -17,6 +15,7 @@ from pathlib import Path
 
 import aiomqtt
 import pytest
+from brokerports import tcp_ports
 
 from sitl_sim import broker as broker_mod
 from sitl_sim.broker import Broker, BrokerError, find_mosquitto, port_accepts
@@ -27,26 +26,8 @@ LOCK_DIR = Path(tempfile.gettempdir())
 
 @pytest.fixture
 def port() -> Iterator[int]:
-    for p in PORTS:
-        fd = os.open(LOCK_DIR / f"ndmpc-test-broker-{p}.lock", os.O_CREAT | os.O_RDWR, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            continue
-        with socket.socket() as s:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                s.bind(("127.0.0.1", p))
-            except OSError:
-                os.close(fd)
-                continue
-        try:
-            yield p
-        finally:
-            os.close(fd)
-        return
-    pytest.fail(f"no free TCP port in {PORTS.start}..{PORTS.stop - 1}")
+    with tcp_ports(1) as ports:
+        yield ports[0]
 
 
 def _utf8(text: bytes) -> bytes:

@@ -53,7 +53,7 @@ from sitl_sim.broker import Broker
 FIRST_ID = 85
 UDP_BASE = 15350
 PEER_PORT = 15399
-SPEEDUP = 3.0
+SPEEDUP = 2.0  # slow enough that a loaded 2-core machine keeps the SITL on time
 SETTLE_SIM_S = 120.0
 
 

@@ -115,7 +115,7 @@ def _scenario(tmp_path: Path) -> Path:
 def _fly(tmp_path: Path, prefix: str, loss_pct: int) -> dict:
     out = tmp_path / f"loss{loss_pct}"
     argv = sitl_sim() + [
-        "fleet", "run", str(_scenario(tmp_path)), "--out", str(out), "--speedup", "4",
+        "fleet", "run", str(_scenario(tmp_path)), "--out", str(out), "--speedup", "2",
         "--netns-prefix", prefix, "--loss", str(loss_pct), "--no-live", "--no-figures",
     ]  # fmt: skip
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=400, cwd=tmp_path)

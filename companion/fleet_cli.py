@@ -85,9 +85,8 @@ class BrokerOptions:
     key_file: Path | None = None
 
     def client(self, role: str):
-        import aiomqtt
-
         from .config import parse_broker_url
+        from .ground_link import mqtt_client
 
         try:
             scheme, host, port = parse_broker_url(self.url)
@@ -99,24 +98,16 @@ class BrokerOptions:
                 password = self.password_file.read_text().rstrip("\r\n")
             except OSError as exc:
                 raise GroundCliError(f"--password-file: cannot read {self.password_file}: {exc.strerror}") from None
-        tls = None
-        if scheme == "mqtts":
-            tls = aiomqtt.TLSParameters(
-                ca_certs=str(self.ca_file) if self.ca_file else None,
-                certfile=str(self.cert_file) if self.cert_file else None,
-                keyfile=str(self.key_file) if self.key_file else None,
-            )
-        return aiomqtt.Client(
-            host,
-            port,
+        return mqtt_client(
+            (scheme, host, port),
             identifier=f"ndmpc-{role}-{secrets.token_hex(4)}",
             username=self.username,
             password=password,
+            ca_file=self.ca_file,
+            cert_file=self.cert_file,
+            key_file=self.key_file,
             keepalive=10,
             timeout=10.0,
-            clean_session=True,
-            protocol=aiomqtt.ProtocolVersion.V311,
-            tls_params=tls,
         )
 
 

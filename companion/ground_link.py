@@ -174,31 +174,18 @@ class GroundLink:
 
     def _client(self) -> aiomqtt.Client:
         g = self.ground
-        scheme, host, port = g.endpoint
-        password = None
-        if g.password_file is not None:
-            password = g.password_file.read_text().rstrip("\r\n")
-        tls = None
-        if scheme == "mqtts":
-            t = g.tls
-            tls = aiomqtt.TLSParameters(
-                ca_certs=str(t.ca_file) if t else None,
-                certfile=str(t.cert_file) if t and t.cert_file else None,
-                keyfile=str(t.key_file) if t and t.key_file else None,
-            )
-        will = aiomqtt.Will(self.status_topic, self._offline_bytes("connection lost"), qos=1, retain=True)
-        return aiomqtt.Client(
-            host,
-            port,
+        t = g.tls
+        return mqtt_client(
+            g.endpoint,
             identifier=f"ndmpc-{self.fleet_id}-{self.me}",
             username=g.username,
-            password=password,
-            will=will,
+            password=g.password_file.read_text().rstrip("\r\n") if g.password_file is not None else None,
+            ca_file=t.ca_file if t else None,
+            cert_file=t.cert_file if t else None,
+            key_file=t.key_file if t else None,
             keepalive=KEEPALIVE_S,
             timeout=CONNECT_TIMEOUT_S,
-            clean_session=True,
-            protocol=aiomqtt.ProtocolVersion.V311,
-            tls_params=tls,
+            will=aiomqtt.Will(self.status_topic, self._offline_bytes("connection lost"), qos=1, retain=True),
         )
 
     async def _session(self) -> None:
@@ -468,3 +455,40 @@ def _describe(exc: BaseException) -> str:
     while isinstance(exc, BaseExceptionGroup) and exc.exceptions:
         exc = exc.exceptions[0]
     return f"{type(exc).__name__}: {exc}"
+
+
+def mqtt_client(
+    endpoint: tuple[str, str, int],
+    *,
+    identifier: str,
+    username: str | None,
+    password: str | None,
+    ca_file=None,
+    cert_file=None,
+    key_file=None,
+    keepalive: int,
+    timeout: float,
+    will: aiomqtt.Will | None = None,
+) -> aiomqtt.Client:
+    """An MQTT 3.1.1 client for (scheme, host, port); TLS for mqtts:// (the system's CAs without ca_file)."""
+    scheme, host, port = endpoint
+    tls = None
+    if scheme == "mqtts":
+        tls = aiomqtt.TLSParameters(
+            ca_certs=str(ca_file) if ca_file else None,
+            certfile=str(cert_file) if cert_file else None,
+            keyfile=str(key_file) if key_file else None,
+        )
+    return aiomqtt.Client(
+        host,
+        port,
+        identifier=identifier,
+        username=username,
+        password=password,
+        will=will,
+        keepalive=keepalive,
+        timeout=timeout,
+        clean_session=True,
+        protocol=aiomqtt.ProtocolVersion.V311,
+        tls_params=tls,
+    )

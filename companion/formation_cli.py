@@ -215,7 +215,7 @@ def validate(file: Path, safe_distance: float | None, scenario: Path | None) -> 
 
     \b
     spacing  every pair at least the safe distance plus the controller's margin apart
-             and the give-way margin (ControllerConfig.spacing_radius(): 1.60 m for the
+             and the give-way margin (ControllerConfig.spacing_radius(): 1.35 m for the
              defaults at Ts = 1 s), measured
              horizontally as the collision constraint does
     bounds   every vehicle within the geofence radius (300 m) of V0; the formation no higher

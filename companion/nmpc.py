@@ -47,7 +47,7 @@ class Limits:
 
 
 # The extra radius the vehicle that gives way keeps (companion/safety.py: right_of_way_radius).
-YIELD_MARGIN_M = 0.5
+YIELD_MARGIN_M = 0.25
 
 
 @dataclass(frozen=True)

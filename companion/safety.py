@@ -78,7 +78,8 @@ def right_of_way_radius(me: int, other: int, base_radius: float) -> float:
     each other's last plan, and they meet; unequal ones break the symmetry while both still
     keep the full margin. Measured offline, two wings crossing with the paper's Ts = 1 s
     bounds: the closest pair 0.09 m with equal radii, 0.69 m when the lower id kept only the
-    bare safe distance, 1.10 m with this rule (paper_v5: 1.10, 1.04, 1.36 m)."""
+    bare safe distance, 0.87 m with this rule at 0.25 m (1.10 m at 0.5 m, which pushed the end
+    of a 2 m chain off its slot whenever packets were lost)."""
     return base_radius if other > me else base_radius + YIELD_MARGIN_M
 
 

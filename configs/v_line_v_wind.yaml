@@ -6,7 +6,7 @@
 # through each other's paths; at step 90 the line becomes the V again and they cross back.
 # The tree stays the same (a change in flight moves offsets, not who follows whom).
 #
-# Both wings keep the full collision margin from each other; the higher id gives way by 0.5 m
+# Both wings keep the full collision margin from each other; the higher id gives way by 0.25 m
 # more (companion/safety.py: right_of_way_radius). With equal radii the two wings, meeting
 # head-on on the centre line, dodge the same way and pass 0.11 m apart (measured offline).
 #

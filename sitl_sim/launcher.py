@@ -552,7 +552,17 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
             companions_wall = time.time()
             phase[0] = "formation flight"
             t0_wall = None
-            while clock.now() < info.end_at_unix + opts.margin_s:
+            last_tick = k0 + plan.steps + math.ceil(opts.margin_s / plan.ts)
+
+            def flown() -> bool:
+                # The window ends when every companion has logged its last tick. The ground link's
+                # clock alone is not enough: over a lossy TCP link its estimate can run ahead (it
+                # once landed the fleet 98 ticks early at 30 % loss). A companion that stops
+                # logging ends it after another 30 s of the vehicle's time.
+                logged = all((tails[v].poll() or {}).get("k", 0) >= last_tick for v in plan.vehicles)
+                return logged or clock.now() >= info.end_at_unix + opts.margin_s + 30.0
+
+            while not flown():
                 dead = procs.dead()
                 if dead:
                     raise LaunchError(f"process exited during the flight: {dead}")

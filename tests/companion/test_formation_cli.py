@@ -143,8 +143,8 @@ def test_validate_names_a_too_close_pair(tmp_path: Path) -> None:
     path = write(tmp_path, data)
     lines = refused(run("validate", path), path)
     assert lines[0] == (
-        f"{path}: formation.vehicles: vehicles 1 and 2 are 0.85 m apart (horizontally), less than 1.60 m "
-        "(safe distance 0.75 m plus the controller's margins 0.85 m)"
+        f"{path}: formation.vehicles: vehicles 1 and 2 are 0.85 m apart (horizontally), less than 1.35 m "
+        "(safe distance 0.75 m plus the controller's margins 0.60 m)"
     )
 
 
@@ -177,13 +177,13 @@ def test_validate_names_every_problem_at_once(tmp_path: Path) -> None:
 
 
 def test_validate_against_a_scenario(tmp_path: Path, configs: Path) -> None:
-    tight = shape(tmp_path, "line", 4, 1.4)
-    assert run("validate", tight).exit_code == 1  # 1.60 m at Ts = 1 s
+    tight = shape(tmp_path, "line", 4, 1.2)
+    assert run("validate", tight).exit_code == 1  # 1.35 m at Ts = 1 s
     fast = run("validate", tight, "--scenario", configs / "paper_v5_10hz.yaml")
-    assert fast.exit_code == 0, fast.output  # 0.75 m + 1.41 m/s^2 * (0.1 s)^2 + 0.5 m to give way
-    assert "needs 1.26 m" in fast.stdout
+    assert fast.exit_code == 0, fast.output  # 0.75 m + 1.41 m/s^2 * (0.1 s)^2 + 0.25 m to give way
+    assert "needs 1.01 m" in fast.stdout
     wide = run("validate", shape(tmp_path, "v", 5, 2.0), "--safe-distance", 3)
-    assert wide.exit_code == 1 and "less than 3.85 m (safe distance 3 m" in wide.stderr
+    assert wide.exit_code == 1 and "less than 3.60 m (safe distance 3 m" in wide.stderr
     stacked = shape(tmp_path, "column", 5, 2.0, "--up", -1)  # V0 flies at 3 m: vehicle 5 at -1 m
     low = run("validate", stacked, "--scenario", configs / "paper_v5.yaml")
     assert low.exit_code == 1

@@ -35,7 +35,7 @@ def test_cli_names_match() -> None:
 def test_default_radius_is_the_controllers() -> None:
     rules = _rules()
     assert rules.safe_distance == 0.75
-    assert rules.radius == pytest.approx(0.75 + math.hypot(0.25, 0.25) + 0.5)  # a_max * Ts^2 at Ts = 1 s, give way
+    assert rules.radius == pytest.approx(0.75 + math.hypot(0.25, 0.25) + 0.25)  # a_max * Ts^2 at Ts = 1 s, give way
     assert (rules.fence_radius, rules.min_alt, rules.max_alt) == (300.0, 0.5, 60.0)
 
 
@@ -74,7 +74,7 @@ def test_tight_spacing_names_every_pair_too_close(shape: str, count: int) -> Non
     assert close
     assert len(checked.problems) == len(close)
     for (a, b), problem in zip(close, checked.problems, strict=True):
-        assert f"vehicles {a} and {b} are " in problem and "less than 1.60 m" in problem
+        assert f"vehicles {a} and {b} are " in problem and "less than 1.35 m" in problem
 
 
 def test_chain_v_is_the_papers_formation(configs) -> None:

@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from launchkit import ours, sitl_sim
 
 from sitl_sim.netns import FleetNetwork, NetworkPlan, leftover, require_root, socket_in
@@ -103,19 +102,10 @@ def test_bridge_carries_multicast_between_namespaces_and_drops_at_the_set_rate(p
     assert leftover(prefix) == []
 
 
-def _scenario(tmp_path: Path) -> Path:
-    """configs/paper_v5.yaml cut to 100 steps (the S-curve's 100 s): the suite's time budget."""
-    data = yaml.safe_load((REPO / "configs" / "paper_v5.yaml").read_text())
-    data["steps"] = 100
-    path = tmp_path / "paper_v5_100.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
-
-
 def _fly(tmp_path: Path, prefix: str, loss_pct: int) -> dict:
     out = tmp_path / f"loss{loss_pct}"
     argv = sitl_sim() + [
-        "fleet", "run", str(_scenario(tmp_path)), "--out", str(out), "--speedup", "2",
+        "fleet", "run", str(REPO / "configs" / "paper_v5.yaml"), "--out", str(out), "--speedup", "2",
         "--netns-prefix", prefix, "--loss", str(loss_pct), "--no-live", "--no-figures",
     ]  # fmt: skip
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=400, cwd=tmp_path)

@@ -18,9 +18,11 @@ BROKER_PORTS = range(15450, 15499)
 LOCK_DIR = Path(tempfile.gettempdir())
 
 
-def _tcp_free(port: int) -> bool:
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+def port_free(kind: int, port: int) -> bool:
+    """Nobody holds `port` (socket.SOCK_STREAM or SOCK_DGRAM) on 127.0.0.1."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        if kind == socket.SOCK_STREAM:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
@@ -42,7 +44,7 @@ def tcp_ports(n: int) -> Iterator[list[int]]:
             except OSError:
                 os.close(fd)
                 continue
-            if not _tcp_free(port):
+            if not port_free(socket.SOCK_STREAM, port):
                 os.close(fd)
                 continue
             fds.append(fd)

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
+from brokerports import port_free
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink.mavutil picks its dialect
 
@@ -270,17 +271,6 @@ class Proc:
         return f"--- {self.name} ({state}): {' '.join(self.argv)}\n{self.output.text(last)}"
 
 
-def _port_free(kind: int, port: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        if kind == socket.SOCK_STREAM:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 class InstanceLocks:
     """The sitl_sim tests' lock files for instances FIRST_ID.., held while a fleet runs, plus
     bind probes of every port the flight will use. Another run (process) holding one is waited
@@ -314,8 +304,8 @@ class InstanceLocks:
             self._fds.append(fd)
             self._ids.append(vid)
             InstanceLocks.held_here.add(vid)
-        busy = [f"tcp {tcp_port_of(v)}" for v in ids if not _port_free(socket.SOCK_STREAM, tcp_port_of(v))]
-        busy += [f"udp {p}" for p in udp_ports if not _port_free(socket.SOCK_DGRAM, p)]
+        busy = [f"tcp {tcp_port_of(v)}" for v in ids if not port_free(socket.SOCK_STREAM, tcp_port_of(v))]
+        busy += [f"udp {p}" for p in udp_ports if not port_free(socket.SOCK_DGRAM, p)]
         if busy:
             self.release()
             raise RuntimeError(f"ports busy: {', '.join(busy)}")

@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 OUT ?= out
 
-SYSDEPS := mosquitto nftables  # the real MQTT broker and the packet-loss rules the tests use
+SYSDEPS := mosquitto nftables iproute2  # the real MQTT broker, the packet-loss rules, network namespaces
 
 .PHONY: demo offline test bench lint clean sysdeps
 

@@ -36,6 +36,7 @@ from unittest import mock
 import flightkit
 import numpy as np
 import pytest
+import yaml
 from brokerports import tcp_ports
 from flightkit import COMPANION, Flight, counters_of, short, write_yaml
 
@@ -355,11 +356,9 @@ GROUND_CONFIGS = {
 }  # fmt: skip
 
 
-@pytest.mark.parametrize("case", list(GROUND_CONFIGS))
-def test_ground_config_is_validated(tmp_path, case):
-    from companion.config import ConfigError, load_vehicle_config
-
-    ground, expect = GROUND_CONFIGS[case]
+def _vehicle_yaml_with_ground(tmp_path: Path, ground: dict) -> Path:
+    """A vehicle config (with its fleet file, key, a CA file and a password file beside it) whose
+    ground section is `ground`."""
     (tmp_path / "ca.crt").write_text("x")
     (tmp_path / "pw").write_text("secret\n")
     data = flightkit.fleet_data(2)
@@ -369,29 +368,30 @@ def test_ground_config_is_validated(tmp_path, case):
     cfg = flightkit.vehicle_config_data(data["start"][0]["id"], fleet_file=fleet_file, key_file=key_file,
                                         url="udpin:127.0.0.1:15398", peer_port=15398, log_dir=tmp_path / "logs",
                                         extra={"ground": ground})  # fmt: skip
+    return write_yaml(tmp_path / "vehicle.yaml", cfg)
+
+
+@pytest.mark.parametrize("case", list(GROUND_CONFIGS))
+def test_ground_config_is_validated(tmp_path, case):
+    from companion.config import ConfigError, load_vehicle_config
+
+    ground, expect = GROUND_CONFIGS[case]
     with pytest.raises(ConfigError) as info:
-        load_vehicle_config(write_yaml(tmp_path / "vehicle.yaml", cfg))
+        load_vehicle_config(_vehicle_yaml_with_ground(tmp_path, ground))
     assert expect in str(info.value), info.value
 
 
 def test_ground_config_defaults_and_paths(tmp_path):
     from companion.config import load_vehicle_config
 
-    (tmp_path / "ca.crt").write_text("x")
-    (tmp_path / "pw").write_text("secret\n")
-    data = flightkit.fleet_data(2)
-    fleet_file = write_yaml(tmp_path / "fleet.yaml", data)
-    key_file = tmp_path / "fleet.key"
-    key_file.write_text(os.urandom(32).hex() + "\n")
     ground = {"broker": "mqtts://broker.example", "username": "u", "password_file": "pw", "tls": {"ca_file": "ca.crt"}}
-    cfg = flightkit.vehicle_config_data(data["start"][0]["id"], fleet_file=fleet_file, key_file=key_file,
-                                        url="udpin:127.0.0.1:15398", peer_port=15398, log_dir=tmp_path / "logs",
-                                        extra={"ground": ground})  # fmt: skip
-    g = load_vehicle_config(write_yaml(tmp_path / "vehicle.yaml", cfg)).model.ground
+    path = _vehicle_yaml_with_ground(tmp_path, ground)
+    g = load_vehicle_config(path).model.ground
     assert g.endpoint == ("mqtts", "broker.example", 8883) and g.topic_prefix == "ndmpc" and g.status_hz == 1.0
     assert g.password_file == tmp_path / "pw" and g.tls.ca_file == tmp_path / "ca.crt"
+    cfg = yaml.safe_load(path.read_text())
     del cfg["ground"]
-    assert load_vehicle_config(write_yaml(tmp_path / "vehicle.yaml", cfg)).model.ground is None
+    assert load_vehicle_config(write_yaml(path, cfg)).model.ground is None
 
 
 def test_push_refuses_a_bad_file_or_lead_before_connecting(tmp_path):

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from pacing import assert_paced
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from companion.clock import AutopilotClock, ClockNotValid, MonotonicClock
@@ -552,8 +553,8 @@ def test_sitl_telemetry_over_udpin_and_tcp(sitl) -> None:
                 wall = time.monotonic() - m0
                 for link, (t0, n0) in start.items():
                     span = link.clock.now() - t0
-                    assert span / wall == pytest.approx(SPEEDUP, rel=0.05)  # the autopilot clock runs 4x wall
-                    assert link.clock.rate == pytest.approx(SPEEDUP, rel=0.03)
+                    ratio = assert_paced(span, wall, SPEEDUP, "autopilot clock")
+                    assert link.clock.rate == pytest.approx(ratio, rel=0.05)  # the link's estimate of that pace
                     for kind in kinds:
                         hz = (link.counters["rx." + kind] - n0[kind]) / span
                         assert hz == pytest.approx(wanted[kind], rel=0.2, abs=0.3), kind

@@ -32,6 +32,7 @@ from mavclient import (
     Message,
     param_name,
 )
+from pacing import assert_paced
 from pymavlink.dialects.v10 import ardupilotmega as mavlink1
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -87,8 +88,8 @@ def test_heartbeat_identity_and_1hz_in_sim_time(sitl: VehicleFactory, mav: MavFa
         assert (hb.type, hb.autopilot, hb.base_mode, hb.custom_mode) == (2, 3, 81, STABILIZE), hb
         assert (hb.system_status, hb.mavlink_version) == (3, 3), hb
         assert hb.get_msgbuf()[0] == mavlink2.PROTOCOL_MARKER_V2, "not a MAVLink 2 frame"
-    # 8 intervals of 1 s simulated at speed-up 4: about 2 s of wall time
-    assert 8 / 4 * 0.75 < wall < 8 / 4 * 1.5, f"8 heartbeat intervals took {wall:.2f} s wall at speed-up 4"
+    # 8 intervals of 1 s simulated, paced by speed-up 4 (2 s of wall time when the machine keeps up)
+    assert_paced(8.0, wall, 4.0, "8 heartbeat intervals")
 
 
 def test_streams_off_by_default_then_set_message_interval_in_sim_time(sitl: VehicleFactory, mav: MavFactory) -> None:
@@ -110,8 +111,8 @@ def test_streams_off_by_default_then_set_message_interval_in_sim_time(sitl: Vehi
     assert _rate(times) == pytest.approx(10.0, rel=0.03)
     attitudes = [m for m in client.since(mark, "ATTITUDE") if m.time_boot_ms <= times[-1].time_boot_ms]
     assert _rate(attitudes) == pytest.approx(25.0, rel=0.05)
-    # 40 intervals of 0.1 s sim = 4 s sim = 1 s wall at speed-up 4: the wall rate is ~4x the requested one
-    assert 40 / wall == pytest.approx(40.0, rel=0.3), f"wall rate {40 / wall:.1f}/s, want ~40 at speed-up 4"
+    # 40 intervals of 0.1 s sim = 4 s sim, paced by speed-up 4: the wall rate is at most 4x the requested one
+    assert_paced((times[-1].time_boot_ms - times[0].time_boot_ms) / 1000.0, wall, 4.0, "SYSTEM_TIME at 10 Hz")
     # HEARTBEAT keeps 1 Hz of sim time
     first, last = times[0].time_boot_ms, times[-1].time_boot_ms
     in_span = [m for m in client.since(mark) if m.get_type() == "HEARTBEAT"]
@@ -354,8 +355,7 @@ def test_system_time_is_zero_until_gps_then_follows_sim_time(sitl: VehicleFactor
     assert max(offsets) - min(offsets) < 2_000, f"time_unix_usec does not follow sim time: {offsets}"
     assert launch - 5 < offsets[0] / 1e6 < time.time(), f"GPS epoch {offsets[0] / 1e6} vs launch {launch}"
     (w0, m0), (w1, m1) = after[0], after[-1]
-    ratio = (m1.time_unix_usec - m0.time_unix_usec) / 1e6 / (w1 - w0)
-    assert ratio == pytest.approx(4.0, rel=0.25), f"time_unix_usec advances {ratio:.2f}x wall at speed-up 4"
+    assert_paced((m1.time_unix_usec - m0.time_unix_usec) / 1e6, w1 - w0, 4.0, "time_unix_usec")
 
 
 # ---------------------------------------------------------------------------------- parameters

@@ -97,6 +97,43 @@ def simulate(scenario: Path, out_dir: Path, no_collision: bool, no_figures: bool
     console.print(f"report in {out_dir}/ (metrics.json, trajectories.csv, figures)")
 
 
+@main.command("build-solver")
+@click.argument("config", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+def build_solver(config: Path) -> None:
+    """Compile the solver CONFIG (a vehicle config or a scenario) needs into the cache, before flight.
+
+    A cold cache compiles at the first start (about a minute for a 30-step horizon on a
+    2-core x86, several on a Pi): do it once after installing or changing the fleet file.
+    """
+    import time
+
+    from .config import ConfigError, parse_vehicle_config
+    from .scenario import ScenarioError, parse_scenario, read_yaml
+    from .solver_backend import SolverBuildError, build_library, default_cache_dir
+
+    try:
+        data = read_yaml(config, ConfigError)
+        if isinstance(data, dict) and "fleet_file" in data:  # a vehicle config: its fleet file has the law
+            sc = parse_vehicle_config(data, str(config), config.parent).fleet
+        else:
+            sc = parse_scenario(data, str(config))
+    except (ConfigError, ScenarioError) as exc:
+        click.echo(f"companion build-solver: {config}: refused\n{exc}", err=True)
+        sys.exit(2)
+    shape = sc.controller.problem_shape(len(sc.vehicles) - 1)
+    t0 = time.monotonic()
+    try:
+        lib = build_library(shape, default_cache_dir())
+    except SolverBuildError as exc:
+        click.echo(f"companion build-solver: {exc}", err=True)
+        sys.exit(1)
+    click.echo(f"{shape.key}: {lib} ({time.monotonic() - t0:.1f} s)")
+
+
 main.add_command(formation)
 formation.add_command(push)  # `companion formation push`: the MQTT ground link (fleet_cli.py)
 main.add_command(fleet)
+
+
+if __name__ == "__main__":
+    main()

@@ -69,6 +69,10 @@ class ControllerConfig:
         way keeps (safety.right_of_way_radius), so a formation never holds a vehicle inside it."""
         return self.base_radius() + YIELD_MARGIN_M
 
+    def problem_shape(self, n_others: int) -> ProblemShape:
+        """The compiled solver this controller needs against n_others other vehicles."""
+        return ProblemShape(self.horizon, n_others, self.collision)
+
 
 @dataclass(frozen=True)
 class Broadcast:
@@ -154,7 +158,7 @@ class AgentController:
         solver: CompiledSolver | None = None,
     ):
         self.config = config
-        self.shape = shape = ProblemShape(config.horizon, n_others, config.collision)
+        self.shape = shape = config.problem_shape(n_others)
         self.solver = sol = solver or load_solver(shape, cache_dir)
         p, m, n_u = shape.horizon, shape.n_others, shape.n_u
         lay = ParamLayout(shape).slices()

@@ -1,6 +1,7 @@
 """The paper's Section 4 claims, reproduced offline on configs/paper_v5*.yaml."""
 
 import pytest
+from prebuild import wait_prebuilt
 
 from companion.report import compute_metrics
 from companion.scenario import load_scenario
@@ -9,6 +10,7 @@ from companion.simulate import simulate
 
 @pytest.fixture(scope="module", params=["paper_v5.yaml", "paper_v5_10hz.yaml"])
 def run(request, configs):
+    wait_prebuilt(request.param)
     sc = load_scenario(configs / request.param)
     trace = simulate(sc)
     return sc, trace, compute_metrics(trace)

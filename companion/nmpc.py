@@ -58,6 +58,7 @@ class ControllerConfig:
     limits: Limits = Limits()
     safe_distance: float = 0.75
     collision: CollisionForm = CollisionForm.SOFT
+    heading_brake: bool = True  # nmpc_problem.build_nlp: price the heading a vehicle stops at
 
     def base_radius(self) -> float:
         """d plus what another vehicle's speed can change within one step (NDMPC.md)."""
@@ -172,11 +173,12 @@ class AgentController:
         self._v_q_others = buf[lay["q_others_prev"]].reshape(m, 4)
         self._v_others_plan = buf[lay["u_others_plan"]].reshape(m, p, 4)
         self._v_radius = buf[lay["radius"]]
-        buf[lay["weights"]] = config.weights.as_array()
         self._timer = timer
         self._mem = _Memory()
         self._u_max = config.limits.u_max(config.ts)
         self._du_max = config.limits.du_max(config.ts)
+        brake = 0.5 / self._du_max[3] if config.heading_brake and self._du_max[3] > 0 else 0.0
+        buf[lay["weights"]] = np.append(config.weights.as_array(), brake)
         nb = shape.n_blocks
         self._starts = np.asarray(shape.block_starts)
         self._block_of = np.repeat(np.arange(nb), shape.blocks)

@@ -12,7 +12,8 @@ from enum import StrEnum
 
 import numpy as np
 
-N_WEIGHTS = 7  # rho_x, rho_y, rho_z, rho_psi, mu, sigma, lambda
+N_WEIGHTS = 8  # rho_x, rho_y, rho_z, rho_psi, mu, sigma, lambda, heading brake (see build_nlp)
+BRAKE_EPS = 1e-4  # rad per step: smooths |r| in the heading brake term
 SOFT_WEIGHT_QUAD = 1e5  # per m^2 of intrusion into a safety radius
 SOFT_WEIGHT_LIN = 1e4  # per m: an exact penalty, so a feasible plan keeps zero slack
 FAR_AWAY = 1.0e4  # where an empty collision slot is parked
@@ -179,10 +180,11 @@ def build_nlp(shape: ProblemShape):
     U = ca.horzcat(*[UB[:, block_of[h]] for h in range(p)])
     starts = set(shape.block_starts)
     u_prev_plan = ca.reshape(blk("u_prev_plan"), 4, p - 1) if p > 1 else None
-    _, leader_path = predict(blk("q_leader_prev"), ca.reshape(blk("u_leader_plan"), 4, p))
+    leader_path_inputs = ca.reshape(blk("u_leader_plan"), 4, p)
+    _, leader_path = predict(blk("q_leader_prev"), leader_path_inputs)
     d_bar = blk("d_bar")
     w = blk("weights")
-    rho, mu, sigma, lam = w[0:4], w[4], w[5], w[6]
+    rho, mu, sigma, lam, brake = w[0:4], w[4], w[5], w[6], w[7]
 
     residuals = []
     own_path, q = [], q_self
@@ -205,6 +207,15 @@ def build_nlp(shape: ProblemShape):
             residuals.append(ca.sqrt(sigma) * dB[:, block_of[h]])
         if h < p - 1:
             residuals.append(ca.sqrt(lam) * (U[:, h] - u_prev_plan[:, h]))
+    # The heading brake (not in the paper): the last stage also prices the heading error the
+    # vehicle would stop at if it began to brake there. The yaw rate changes by at most a per
+    # step, so relative yaw rate r (rad per step) still turns r|r|/(2a) before it is zero;
+    # `brake` = 1/(2a). A 3-step horizon against 15 steps of braking from the yaw rate bound
+    # cannot see that otherwise: followers overshoot, and along a chain the overshoot grew
+    # into +-1.7 rad heading swings in SITL flight (each link's offsets turn with it).
+    rate = leader_path_inputs[:, p - 1][3] - U[:, p - 1][3]
+    e_stop = e[3] + brake * rate * ca.sqrt(rate * rate + BRAKE_EPS**2)
+    residuals.append(ca.sqrt(rho[3]) * ca.sin(e_stop / 2))
     if shape.n_slack:
         residuals.append(np.sqrt(SOFT_WEIGHT_QUAD) * S)
     r = ca.vertcat(*residuals)

@@ -124,6 +124,8 @@ def vehicle(
 @click.option("--spacing", type=float, default=5.0, show_default=True, help="m between vehicles, in a row east")
 @click.option("--speedup", type=float, default=1.0, show_default=True)
 @click.option("--out-base", default=None, help="udp:HOST:PORT for instance 1; instance I gets PORT + 10 * (I - 1)")
+@click.option("--gcs-out-base", default=None,
+              help="a second udpout, to a ground station: udp:HOST:PORT for instance 1, + 10 * (I - 1)")  # fmt: skip
 @click.option("--host", default="127.0.0.1", show_default=True)
 @click.option("--param", "params", multiple=True, help="NAME=VALUE for every vehicle")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -141,7 +143,21 @@ def vehicle(
 @AUTOPILOT_OPTION
 @click.pass_context
 def fleet(
-    ctx, count, scenario, home, spacing, speedup, out_base, host, params, seed, duration, truth_log, netns, autopilot
+    ctx,
+    count,
+    scenario,
+    home,
+    spacing,
+    speedup,
+    out_base,
+    gcs_out_base,
+    host,
+    params,
+    seed,
+    duration,
+    truth_log,
+    netns,
+    autopilot,
 ) -> None:
     """N vehicles in one process (instances 1..N, sysid = instance); `fleet run` flies a whole mission."""
     if ctx.invoked_subcommand is not None:
@@ -150,7 +166,7 @@ def fleet(
         raise click.UsageError("give either --count or --scenario")
     try:
         base_home = parse_home(home)
-        out = parse_udp(out_base) if out_base else None
+        outs = [parse_udp(b) for b in (out_base, gcs_out_base) if b]
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None
     if scenario:
@@ -164,7 +180,7 @@ def fleet(
     plans = [
         LinkPlan(
             host=host,
-            udp_out=((out[0], out[1] + 10 * (i - 1)),) if out else (),
+            udp_out=tuple((host_, port + 10 * (i - 1)) for host_, port in outs),
             netns=vehicle_namespace(netns, i) if netns else None,
         )
         for i in instances

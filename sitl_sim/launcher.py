@@ -31,7 +31,7 @@ from pathlib import Path
 
 import yaml
 
-from companion.mavlink_link import LinkError
+from companion.mavlink_link import CommandError, LinkError
 
 from .netns import FleetNetwork, NetnsError, NetworkPlan, inside
 from .procs import pdeathsig
@@ -43,6 +43,12 @@ GCS_COMPID = 190
 MIN_TAKEOFF_M = 1.5
 COMPANION_START_WALL_S = 3.0  # wall s a companion process takes to start ticking (imports, solver load)
 MODE_NAMES = {0: "STABILIZE", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND", 17: "BRAKE"}
+# Across namespaces the ground station listens on UDP, PORT + 10 * (I - 1) for vehicle I, on its
+# own address: a ground link over a lossy radio is datagrams (ArduPilot's telemetry radios,
+# MAVProxy's udpin). TCP over the 30 %-lossy bridge stalled for tens of seconds in its
+# retransmission backoff and one LAND went unacknowledged through 4 attempts.
+GCS_UDP_BASE = 14700
+GCS_LOSSY_RETRIES = 9  # a command and its ACK both cross the bridge: 0.51 lost per try at 30 %
 GCS_STREAMS = {33: 10.0, 30: 5.0, 1: 2.0, 2: 2.0, 245: 2.0}  # GPI, ATTITUDE, SYS_STATUS, SYSTEM_TIME, EXT_SYS_STATE
 
 
@@ -94,10 +100,6 @@ class RunPlan:
 
     def namespace(self, v: int) -> str | None:
         return self.network.vehicle(v) if self.network else None
-
-    def sitl_address(self, v: int) -> str:
-        """Where the ground station reaches vehicle v's SITL."""
-        return self.network.address(v) if self.network else "127.0.0.1"
 
 
 @dataclass
@@ -401,15 +403,19 @@ async def _wait_for(cond, clock, sim_s: float, what: str, procs: Processes) -> N
 
 
 async def _ground_link(stack: contextlib.AsyncExitStack, plan: RunPlan, v: int, attempts: int = 5):
-    """The ground station's MAVLink link to vehicle v, entered on `stack`. A lossy bridge drops
-    SYNs and ARP requests too: TCP's own retries need a long timeout, and an unanswered ARP
-    (host unreachable) another attempt."""
+    """The ground station's MAVLink link to vehicle v, entered on `stack`: TCP on one machine,
+    UDP across namespaces (GCS_UDP_BASE), where a lossy bridge may also keep the first
+    heartbeat from arriving within the connect timeout: then another attempt."""
     from companion.mavlink_link import MavlinkLink
 
     for attempt in range(attempts):
-        link = MavlinkLink(f"tcp:{plan.sitl_address(v)}:{5760 + 10 * v}", v, plan.datum, own_sysid=GCS_SYSID,
-                           compid=GCS_COMPID, streams=GCS_STREAMS, connect_timeout=15.0,
-                           command_timeout=3.0 if plan.network else 1.0)  # fmt: skip
+        if plan.network:
+            url = f"udpin:{plan.network.ground_address}:{GCS_UDP_BASE + 10 * (v - 1)}"
+            lossy = {"command_timeout": 1.0, "command_retries": GCS_LOSSY_RETRIES}
+        else:
+            url, lossy = f"tcp:127.0.0.1:{5760 + 10 * v}", {}
+        link = MavlinkLink(url, v, plan.datum, own_sysid=GCS_SYSID, compid=GCS_COMPID, streams=GCS_STREAMS,
+                           connect_timeout=15.0, **lossy)  # fmt: skip
         try:
             return await stack.enter_async_context(link)
         except LinkError:
@@ -425,10 +431,18 @@ async def _takeoff(v: int, link, alt: float, opts: LaunchOptions, procs: Process
     info.event(f"vehicle {v} armable")
 
     async def climb() -> None:
+        # Over a lossy link an ACK can be lost after its command took effect, and the repeat is
+        # then refused (a TAKEOFF when already climbing): what counts is the vehicle's state.
         await link.set_mode(ARDUPILOT_GUIDED)
         if not (link.state and link.state.armed):
             await link.arm()
-        await link.takeoff(alt)
+        z0 = link.state.q[2] if link.state else 0.0
+        try:
+            await link.takeoff(alt)
+        except CommandError:
+            await asyncio.sleep(1.0)
+            if not (link.state and link.state.armed and link.state.q[2] > z0 + 0.2):
+                raise
 
     await _retry(climb, f"vehicle {v}: GUIDED/arm/takeoff refused", pause_s=1.0)
     info.event(f"vehicle {v} takeoff to {alt:.1f} m accepted")
@@ -439,7 +453,6 @@ async def _takeoff(v: int, link, alt: float, opts: LaunchOptions, procs: Process
 
 async def _retry(action, refused: str, pause_s: float, attempts: int = 5) -> None:
     """A ground-station command sequence, tried a bounded number of times."""
-    from companion.mavlink_link import CommandError, LinkError
 
     for attempt in range(attempts):
         try:
@@ -477,7 +490,8 @@ async def fly(opts: LaunchOptions, plan: RunPlan, procs: Processes, info: RunInf
     if plan.network:
         # Each vehicle's sockets in its own namespace: the companion there reaches it on its
         # loopback, the ground station across the bridge.
-        argv += ["--netns", plan.network.prefix, "--host", "0.0.0.0"]
+        argv += ["--netns", plan.network.prefix, "--host", "0.0.0.0",
+                 "--gcs-out-base", f"udp:{plan.network.ground_address}:{GCS_UDP_BASE}"]  # fmt: skip
     build = asyncio.create_task(asyncio.to_thread(prebuild_solvers, plan))
     if opts.broker is None:
         # The fleet's broker for this run (a local mosquitto, else the embedded amqtt), on the

@@ -558,8 +558,9 @@ def test_sitl_telemetry_over_udpin_and_tcp(sitl) -> None:
                     for kind in kinds:
                         hz = (link.counters["rx." + kind] - n0[kind]) / span
                         assert hz == pytest.approx(wanted[kind], rel=0.2, abs=0.3), kind
-                    # the state's own timestamp is the vehicle's time: a little behind the clock
-                    assert 0.0 <= link.clock.now() - link.state.time_s < 0.3
+                    # the state's own timestamp is the vehicle's time: close to the clock's estimate of
+                    # it (a little behind; ahead by the estimate's lag when the SITL's pace varies)
+                    assert abs(link.clock.now() - link.state.time_s) < 0.3
 
                 # what the vehicle received from the udpin link: HEARTBEATs at 1 Hz wall from (70, 191)
                 heard = tap.to_vehicle[hb0:]
@@ -678,7 +679,7 @@ def test_sitl_guided_flight_over_udpin(sitl) -> None:
             assert "Arming motors" in texts and "Disarm: vehicle is flying" in texts
             assert link.counters["handler_error"] == link.counters["task_error"] == 0
 
-    run(main(), 40.0)
+    run(main(), 90.0)  # a guard only: at speed-up 4 it takes ~15 s, longer where the SITL cannot keep up
 
 
 def test_sitl_tcp_link_survives_a_restart(sitl) -> None:

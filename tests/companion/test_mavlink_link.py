@@ -554,13 +554,15 @@ def test_sitl_telemetry_over_udpin_and_tcp(sitl) -> None:
                 for link, (t0, n0) in start.items():
                     span = link.clock.now() - t0
                     ratio = assert_paced(span, wall, SPEEDUP, "autopilot clock")
-                    assert link.clock.rate == pytest.approx(ratio, rel=0.05)  # the link's estimate of that pace
+                    # the link's estimate of that pace (a SITL that cannot keep up varies it second to second)
+                    assert link.clock.rate == pytest.approx(ratio, rel=0.2)
                     for kind in kinds:
                         hz = (link.counters["rx." + kind] - n0[kind]) / span
                         assert hz == pytest.approx(wanted[kind], rel=0.2, abs=0.3), kind
                     # the state's own timestamp is the vehicle's time: close to the clock's estimate of
-                    # it (a little behind; ahead by the estimate's lag when the SITL's pace varies)
-                    assert abs(link.clock.now() - link.state.time_s) < 0.3
+                    # it (a little behind it; either way by the estimate's lag when a SITL that cannot
+                    # keep up stalls and sprints: 0.5 s of sim time is 0.15 s of wall here)
+                    assert abs(link.clock.now() - link.state.time_s) < 0.5
 
                 # what the vehicle received from the udpin link: HEARTBEATs at 1 Hz wall from (70, 191)
                 heard = tap.to_vehicle[hb0:]

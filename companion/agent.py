@@ -24,6 +24,7 @@ from .safety import (
     closing_speed,
     geofence,
     neighbour_radius,
+    plan_conflict,
     right_of_way_radius,
     tracking_margin,
 )
@@ -207,7 +208,7 @@ class FormationAgent:
         else:
             leader_bc = align(peers[choice.leader].packet, k, self.p)
         self.controller.set_d_bar(choice.d_bar)
-        neighbours, ages = [], {}
+        neighbours, ages, paths = [], {}, {}
         for v in self.others:
             pv = peers.get(v)
             if pv is None or pv.age_s > fs.neighbour_drop_s:
@@ -221,6 +222,9 @@ class FormationAgent:
             radius = neighbour_radius(r0, pv.age_s, self.ts, fs.neighbour_margin_mps, self._accel_xy)
             neighbours.append(Neighbour(bc, radius))
             ages[v] = pv.age_s
+            if pv.age_s <= 2 * self.ts:  # older data is a guess: the grown radius covers it
+                q_now = step(bc.q, bc.plan[0])
+                paths[v] = rollout(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]]))
         deadline = fs.solver_deadline_fraction * self.ts
         result = self.controller.solve(own.q, self._mem.u_applied, leader_bc, neighbours, deadline_s=deadline)
         sp, cut = clamp(Setpoint.from_input(result.u0, self.ts), self.cfg.model.limits)
@@ -230,6 +234,11 @@ class FormationAgent:
             health |= Health.FALLBACK
         plan = result.inputs.copy()
         plan[0] = self._mem.u_applied  # what was actually applied, clamp included
+        too_close = self.fleet.controller.safe_distance + fs.conflict_margin_m
+        conflict = plan_conflict(rollout(np.asarray(own.q, dtype=float), plan), paths, too_close, fs.conflict_stages)
+        if conflict is not None:
+            v, h, sep = conflict
+            return self._hold(k, own, f"conflict: plan {sep:.2f} m from V{v} in {h} step(s)", Health.HOLDING)
         packet = self._packet(k, own, plan, health)
         # where the leader is now: its k-1 broadcast moved by the input it applied at k-1
         ql = self.reference_q(k) if choice.leader == VIRTUAL_LEADER else step(leader_bc.q, leader_bc.plan[0])

@@ -107,6 +107,11 @@ class FailsafeConfig(_Strict):
     # v * tracking_lag_s nearer than the law's model puts it (ArduCopter: ~0.7 s to 63 %)
     tracking_lag_s: Annotated[float, Field(ge=0, le=5)] = 0.7
     neighbour_drop_s: Pos = 3.0
+    # the last line (safety.plan_conflict): when the plan just solved would bring the vehicle
+    # within safe distance + conflict_margin_m of a neighbour's broadcast plan in its first
+    # conflict_stages steps, it is not flown: brake and hover this tick instead
+    conflict_margin_m: Annotated[float, Field(ge=0, le=5)] = 0.15
+    conflict_stages: Annotated[int, Field(ge=1, le=100)] = 2
     solver_deadline_fraction: Annotated[float, Field(gt=0, le=0.9)] = 0.5  # of Ts
 
 

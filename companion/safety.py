@@ -143,3 +143,25 @@ def _offset_between(q_leader: np.ndarray, q_follower: np.ndarray) -> tuple[float
     forward = c * dx + s * dy
     right = s * dx - c * dy
     return (forward, right, float(q_follower[2] - q_leader[2]), float(q_follower[3] - q_leader[3]))
+
+
+def plan_conflict(
+    own_path: np.ndarray, others: dict[int, np.ndarray], distance: float, stages: int
+) -> tuple[int, int, float] | None:
+    """The closest neighbour whose predicted path (stages x >= 2, fleet frame) comes within
+    `distance` of own_path in the first `stages` steps: (vehicle, step 1.., separation), or None.
+
+    The law keeps its radii with a slack priced per intrusion; a plan that still ends up this
+    close (a dodge from a neighbour's stale, rolled-forward position into its real one, seen at
+    30 % loss: two vehicles 0.05 m apart) is one the vehicle must not fly."""
+    worst: tuple[int, int, float] | None = None
+    n = min(stages, len(own_path))
+    for v, path in others.items():
+        m = min(n, len(path))
+        if m == 0:
+            continue
+        sep = np.hypot(*(own_path[:m, :2] - path[:m, :2]).T)
+        h = int(np.argmin(sep))
+        if sep[h] < distance and (worst is None or sep[h] < worst[2]):
+            worst = (v, h + 1, float(sep[h]))
+    return worst

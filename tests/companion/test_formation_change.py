@@ -137,3 +137,32 @@ def test_scenario_files_with_changes_load(configs: Path) -> None:
     sc = load_scenario(configs / "v_line_v_wind.yaml")
     assert [at for at, _ in sc.changes] == [40, 90]
     assert sc.model.sitl_params["SIM_WIND_SPD"] == 3.0
+
+
+def _tick_with_v3(agent, v3_north_per_step: float):
+    """Vehicle 2 hovering on its slot at tick 11; V3's broadcast of tick 10 heads north at it."""
+    from companion.agent import PeerView
+    from companion.state import Autopilot, Health, PeerPacket, VehicleState
+
+    k = 11
+    own = VehicleState(float(k), np.array([-2.5, 2.5, 4.0, 0.0]), np.zeros(3), True, 4, True, True, Autopilot.ARDUPILOT)
+
+    def packet(v: int, q: list[float], plan_row: list[float]) -> PeerView:
+        pkt = PeerPacket(agent.fleet.model.fleet_id, v, k - 1, float(k - 1), np.array(q), np.tile(plan_row, (3, 1)),
+                         1.0, 3, 4, Health.LINK_OK | Health.COMMANDING)  # fmt: skip
+        return PeerView(pkt, 0.9)
+
+    peers = {1: packet(1, [0.0, 0.0, 4.0, 0.0], [0.0, 0.0, 0.0, 0.0]),
+             3: packet(3, [-2.5, 0.9, 4.0, 0.0], [0.0, v3_north_per_step, 0.0, 0.0])}  # fmt: skip
+    return agent.tick(k, own, peers, link_alive=True)
+
+
+def test_a_plan_that_would_meet_a_neighbour_is_not_flown(service_agent) -> None:
+    """V3's broadcast plan crosses vehicle 2's slot next step; the rate bounds leave vehicle 2 no
+    way out within the law: it brakes and hovers, and says why (safety.plan_conflict)."""
+    head_on = _tick_with_v3(service_agent, 0.8)
+    assert head_on.record.get("hold") is True, head_on.record
+    assert "conflict" in head_on.reason and "V3" in head_on.reason
+    assert (head_on.setpoint.forward, head_on.setpoint.left) == (0.0, 0.0)
+    away = _tick_with_v3(service_agent, -0.8)  # the same neighbour flying away: flown as planned
+    assert not away.record.get("hold"), away.record

@@ -9,7 +9,7 @@ from companion.agent import align, body_input
 from companion.config import GeofenceConfig, LeaderLost, LimitsConfig
 from companion.formation import Formation, Offset, Slot
 from companion.geometry import formation_vector, rollout
-from companion.safety import FenceState, Setpoint, choose_leader, clamp, geofence, neighbour_radius
+from companion.safety import FenceState, Setpoint, choose_leader, clamp, geofence, neighbour_radius, plan_conflict
 from companion.state import Health, PeerPacket
 
 
@@ -85,3 +85,15 @@ def test_body_input_is_the_inverse_of_the_model():
     u = body_input(vel, psi, 0.1)
     moved = rollout(np.array([0, 0, 0, psi]), [u])[-1]
     np.testing.assert_allclose(moved[:3], vel * 0.1, atol=1e-12)
+
+
+def test_plan_conflict_names_the_closest_neighbour_within_the_first_stages() -> None:
+    own = np.array([[0.0, 0.0, 3.0, 0.0], [1.0, 0.0, 3.0, 0.0], [2.0, 0.0, 3.0, 0.0]])
+    crossing = np.array([[1.0, 2.0, 3.0, 0.0], [1.0, 0.6, 3.0, 0.0], [1.0, -1.0, 3.0, 0.0]])  # 0.6 m at step 2
+    far = own + np.array([0.0, 3.0, 0.0, 0.0])
+    late = np.array([[5.0, 5.0, 3.0, 0.0], [5.0, 5.0, 3.0, 0.0], [2.0, 0.1, 3.0, 0.0]])  # close only at step 3
+    assert plan_conflict(own, {2: far}, 0.9, 2) is None
+    v, h, sep = plan_conflict(own, {2: far, 3: crossing, 4: late}, 0.9, 2)
+    assert (v, h) == (3, 2) and sep == pytest.approx(0.6)
+    assert plan_conflict(own, {4: late}, 0.9, 3)[:2] == (4, 3)
+    assert plan_conflict(own, {}, 0.9, 2) is None

@@ -36,6 +36,8 @@ failsafe:
   tracking_margin_m: 0.3          # added to every collision radius in flight (position hold error, GPS)
   tracking_lag_s: 0.7             # plus this times the speed at which two vehicles close in: the autopilot's lag
   neighbour_drop_s: 3.0           # then it is dropped from the collision set
+  conflict_margin_m: 0.15         # a solved plan within safe distance + this of a neighbour's fresh plan
+  conflict_stages: 2              # in its first this many steps is not flown: brake and hover instead
   solver_deadline_fraction: 0.5   # of Ts; past it the solve is a fallback
 
 autonomy:

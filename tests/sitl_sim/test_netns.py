@@ -152,13 +152,9 @@ def test_paper_scenario_across_namespaces_at_10_percent_loss(tmp_path: Path, pre
     assert m10["final_formation_error_m"] < 0.3
 
 
-@pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss the formation is not safe yet: one flight of three here brought "
-    "V1 and V2 within 0.05 m (truth, both with one-tick-old data, crossing at 1.3 m/s); the others kept "
-    ">= 1.31 m. Runs every time, so that the day it passes shows as XPASS.",
-    strict=False,
-)
 def test_paper_scenario_across_namespaces_at_30_percent_loss(tmp_path: Path, prefix: str) -> None:
+    # Before the conflict hold (companion/safety.plan_conflict) one flight of three here brought
+    # V1 and V2 within 0.05 m; since, 3 of 3 kept >= 0.79 m.
     m30 = _fly(tmp_path, prefix, 30)
     _check_common(m30, 0.30)
     # still converging: the formation that starts metres off flies its last 20 steps within a

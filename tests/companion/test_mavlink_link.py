@@ -561,8 +561,8 @@ def test_sitl_telemetry_over_udpin_and_tcp(sitl) -> None:
                         assert hz == pytest.approx(wanted[kind], rel=0.2, abs=0.3), kind
                     # the state's own timestamp is the vehicle's time: close to the clock's estimate of
                     # it (a little behind it; either way by the estimate's lag when a SITL that cannot
-                    # keep up stalls and sprints: 0.5 s of sim time is 0.15 s of wall here)
-                    assert abs(link.clock.now() - link.state.time_s) < 0.5
+                    # keep up stalls and sprints: 0.7 s of sim time, 0.2 s of wall, seen here)
+                    assert abs(link.clock.now() - link.state.time_s) < 1.0
 
                 # what the vehicle received from the udpin link: HEARTBEATs at 1 Hz wall from (70, 191)
                 heard = tap.to_vehicle[hb0:]

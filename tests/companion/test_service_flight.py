@@ -193,8 +193,10 @@ class TestThreeVehicles:
         f.wait_settled([vid], 0.25, 5, 90.0)
         recs = f.records(vid)
 
-        idle = between(recs, t_loiter + TS, t_guided)
-        assert len(idle) >= 6, lines(between(recs, t_loiter - 2, t_guided + 2), t_loiter)
+        # a record's t is its position sample's time; the HEARTBEAT it acted on can be up to a
+        # tick newer, so the tick just before the switch back may already see GUIDED
+        idle = between(recs, t_loiter + TS, t_guided - TS)
+        assert len(idle) >= 5, lines(between(recs, t_loiter - 2, t_guided + 2), t_loiter)
         wrong = [r for r in idle if r["commanding"] or "custom_mode 5" not in r["reason"]]
         assert not wrong, f"still commanding in LOITER (switch at t=0):\n{lines(wrong, t_loiter)}"
         # no setpoint went out while in LOITER: the counter stands still from the first idle tick on

@@ -704,7 +704,8 @@ def test_sitl_tcp_link_survives_a_restart(sitl) -> None:
             assert link.counters["link.connects"] == 2
             seq = link.position_seq
             await wait_for(lambda: link.position_seq > seq + 10, 3.0, "streams again (re-requested)")
-            assert link.counters["streams.accepted"] >= 2 * len(DEFAULT_STREAMS)
+            # every stream re-requested and acknowledged (the ACKs may trail the first positions)
+            await wait_for(lambda: link.counters["streams.accepted"] >= 2 * len(DEFAULT_STREAMS), 3.0, "stream ACKs")
             await wait_for(lambda: link.clock.epoch > epoch, 3.0, "a new clock epoch")  # the vehicle rebooted
             assert link.counters["handler_error"] == link.counters["task_error"] == 0
 

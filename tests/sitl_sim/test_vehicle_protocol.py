@@ -99,7 +99,9 @@ def test_streams_off_by_default_then_set_message_interval_in_sim_time(sitl: Vehi
     client.wait_for(lambda: time.monotonic() > end, 1e9, "2 s of listening", wall_timeout=3.0)
     kinds = Counter(m.get_type() for m in client.log)
     assert set(kinds) <= {"HEARTBEAT", "STATUSTEXT"}, f"streams on without a request: {kinds}"
-    assert kinds["HEARTBEAT"] >= 6, kinds  # ~8 at 1 Hz sim, speed-up 4
+    # ~8 at 1 Hz sim when the SITL keeps speed-up 4, fewer where it cannot (pacing.py); their
+    # 1 Hz of sim time is checked against SYSTEM_TIME below
+    assert kinds["HEARTBEAT"] >= 3, kinds
 
     mark = client.mark()
     t_wall = time.monotonic()

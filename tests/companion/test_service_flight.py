@@ -164,7 +164,10 @@ class TestThreeVehicles:
             for r in recs:
                 ages = r["peer_ages_s"]
                 assert set(ages) == others, f"vehicle {v} tick {r['k']}: peers {ages}"
-                assert all(0.5 * TS <= a <= 1.5 * TS for a in ages.values()), f"vehicle {v} tick {r['k']}: ages {ages}"
+                # one tick old; by up to 3/4 of a tick either way where the SITL cannot keep its
+                # speed-up and stalls and sprints (0.29 s seen on a loaded 2-core machine)
+                fresh = all(0.25 * TS <= a <= 1.75 * TS for a in ages.values())
+                assert fresh, f"vehicle {v} tick {r['k']}: ages {ages}"
             leader = fleet.formation.leader_of(v)
             if leader:  # independent of the record's own prediction: the leader's logged position at the same tick
                 d_bar = fleet.formation.d_bar(v)

@@ -216,14 +216,14 @@ class FormationAgent:
             bc = align(pv.packet, k, self.p)
             if bc is None:
                 continue
-            closing = closing_speed(own.q, own.vel_enu, step(bc.q, bc.plan[0]), _velocity_enu(bc, self.ts))
+            q_now = step(bc.q, bc.plan[0])  # where it is now: its k-1 broadcast moved by its input then
+            closing = closing_speed(own.q, own.vel_enu, q_now, _velocity_enu(bc, self.ts))
             r0 = right_of_way_radius(self.me, v, self.base_radius)
             r0 += tracking_margin(closing, fs.tracking_margin_m, fs.tracking_lag_s)
             radius = neighbour_radius(r0, pv.age_s, self.ts, fs.neighbour_margin_mps, self._accel_xy)
             neighbours.append(Neighbour(bc, radius))
             ages[v] = pv.age_s
             if pv.age_s <= 2 * self.ts:  # older data is a guess: the grown radius covers it
-                q_now = step(bc.q, bc.plan[0])
                 paths[v] = rollout(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]]))
         deadline = fs.solver_deadline_fraction * self.ts
         result = self.controller.solve(own.q, self._mem.u_applied, leader_bc, neighbours, deadline_s=deadline)

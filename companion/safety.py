@@ -148,12 +148,13 @@ def _offset_between(q_leader: np.ndarray, q_follower: np.ndarray) -> tuple[float
 def plan_conflict(
     own_path: np.ndarray, others: dict[int, np.ndarray], distance: float, stages: int
 ) -> tuple[int, int, float] | None:
-    """The closest neighbour whose predicted path (stages x >= 2, fleet frame) comes within
-    `distance` of own_path in the first `stages` steps: (vehicle, step 1.., separation), or None.
+    """The closest neighbour whose predicted path (one row per step, x and y first, fleet frame)
+    comes within `distance` of own_path in the first `stages` steps: (vehicle, step 1.., separation),
+    or None.
 
-    The law keeps its radii with a slack priced per intrusion; a plan that still ends up this
+    The soft form's one slack prices only the worst intrusion, so a plan may still end up this
     close (a dodge from a neighbour's stale, rolled-forward position into its real one, seen at
-    30 % loss: two vehicles 0.05 m apart) is one the vehicle must not fly."""
+    30 % loss: two vehicles 0.05 m apart); it is one the vehicle must not fly."""
     worst: tuple[int, int, float] | None = None
     n = min(stages, len(own_path))
     for v, path in others.items():

@@ -39,6 +39,10 @@ def prefix(request):
     require_root()  # fails (NetnsError) with the reason when not root or nftables is missing
     name = f"ndt{os.getpid() % 10000}{request.node.name[-1]}"[:10]
     yield name
+    _remove_leftovers(name)
+
+
+def _remove_leftovers(name: str) -> None:
     for ns in leftover(name):  # only if the code under test failed to clean up
         subprocess.run(["ip", "netns", "del", ns], check=False)
 
@@ -161,8 +165,7 @@ def flight30(tmp_path_factory):
         tmp = tmp_path_factory.mktemp("netns30")
         yield _fly(tmp, name, 30), tmp / "loss30"
     finally:
-        for ns in leftover(name):  # only if the code under test failed to clean up
-            subprocess.run(["ip", "netns", "del", ns], check=False)
+        _remove_leftovers(name)
 
 
 @pytest.mark.xfail(

@@ -21,7 +21,7 @@ from .agent import Decision, FormationAgent, PeerView
 from .config import VehicleConfig
 from .flight_log import FlightLog
 from .mavlink_link import CommandError, LinkError, MavlinkLink
-from .peers import MulticastPeers, PeerTable
+from .peers import MulticastPeers, PacketError, PeerTable
 from .safety import Setpoint
 from .systemd_notify import notify_systemd
 
@@ -54,6 +54,7 @@ class ServiceStats:
     fallbacks: int = 0
     resends: int = 0
     no_state: int = 0
+    unsendable: int = 0
     solve_ms: list[float] = field(default_factory=list)
     loop_lag_ms: deque = field(default_factory=lambda: deque(maxlen=6000))  # event-loop responsiveness
 
@@ -175,7 +176,7 @@ class CompanionService:
         state = link.state
         mono = time.monotonic()
         alive = self._link_alive(link)
-        if state is None:
+        if state is None or not math.isfinite(state.time_s):  # no position yet, or none on the clock's time
             self.stats.no_state += 1
             self._command = None
             return
@@ -198,7 +199,11 @@ class CompanionService:
             if not decision.result.success:
                 self.stats.fallbacks += 1
                 log.warning("tick=%d fallback=%s reason=%s", k, decision.result.fallback, decision.result.reason)
-        peers.send(decision.packet)
+        try:
+            peers.send(decision.packet)
+        except PacketError as exc:  # a packet this tick cannot encode is not sent; the loop goes on
+            self.stats.unsendable += 1
+            log.error("tick=%d own packet not sent: %s", k, exc)
         sent = time.monotonic()
         record = decision.record
         record["latency_ms"] = {
@@ -234,6 +239,7 @@ class CompanionService:
             "fallbacks": s.fallbacks,
             "resends": s.resends,
             "no_state": s.no_state,
+            "unsendable": s.unsendable,
             "loop_lag_ms_max": round(max(s.loop_lag_ms, default=0.0), 3),
             "loop_lag_ms_p99": round(float(np.percentile(s.loop_lag_ms, 99)), 3) if s.loop_lag_ms else 0.0,
         }

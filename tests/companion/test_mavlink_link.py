@@ -349,6 +349,9 @@ def test_link_against_a_scripted_autopilot() -> None:
             assert c["ignore.not_autopilot"] >= 1 and c["ignore.before_identity"] >= 1
             assert link.position_seq == seq and link.state.q[:3] == pytest.approx([-5.0, 20.0, 3.0], abs=0.01)
             assert link.state.airborne is False  # EXTENDED_SYS_STATE wins over relative_alt
+            # the position heard before the clock gets its time once the clock can map it (a tick between
+            # SYSTEM_TIME and the next position once sent a packet with a NaN time, and the service died)
+            assert link.state.time_s == pytest.approx(1.8e9 - 0.5, abs=1e-3)
             ap.send(_gpi(1520, float(lat), float(lon), float(alt)), dest)
             await wait_for(lambda: link.position_seq > seq, 2.0, "a good position")
             assert link.state.time_s == pytest.approx(1.8e9 + 0.02)  # its own timestamp on GPS time

@@ -113,6 +113,14 @@ def vehicle(
     sys.exit(serve_forever(RunConfig([spec], [plan], speedup=speedup, seed=seed, duration_s=duration)))
 
 
+@main.command("compile")
+def compile_() -> None:
+    """Compile the physics and controller kernels into numba's cache (make does it at install)."""
+    from .fleet_sim import compile_kernels
+
+    compile_kernels()
+
+
 @main.group(invoke_without_command=True)
 @click.option("--count", "-n", type=click.IntRange(1, 200), help="N vehicles in a row (or --scenario)")
 @click.option(

@@ -26,22 +26,29 @@ lead it slightly, and rotor drag (~1.1 m/s^2 at 3 m/s) is what the velocity I te
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from sitl_sim.physics import (
     GRAVITY,
     MOTOR_SPIN,
     PITCH_ARM,
+    PITCH_ARM_T,
     ROLL_ARM,
+    ROLL_ARM_T,
+    SPIN_T,
     QuadParams,
-    quat_from_euler,
-    quat_multiply,
+    euler_to_quat,
+    quat_mul,
+    quat_yaw,
 )
 from sitl_sim.types import ControlLimits, FleetTargets, FleetTruth, Horizontal, MotorState, Vertical
 
-# plain ints: comparing arrays with IntEnum members goes through the enum machinery every call
+# plain ints for the compiled kernel
 _FLYING, _IDLE = int(MotorState.FLYING), int(MotorState.IDLE)
 _H_POSITION, _H_LEVEL = int(Horizontal.POSITION), int(Horizontal.LEVEL)
 _V_POSITION, _V_THROTTLE = int(Vertical.POSITION), int(Vertical.THROTTLE)
@@ -81,44 +88,49 @@ class Gains:
     min_lift: float = 0.2  # fraction of g: the least upward specific force ever asked (keeps the thrust axis)
 
 
-def sqrt_controller(error: np.ndarray, p: float, second_ord_lim: float, dt: float) -> np.ndarray:
+# --- scalar pieces of the cascade (compiled; ArduPilot's names where it has them) ------------------
+
+
+@njit(cache=True, inline="always")
+def sqrt_controller(error, p, second_ord_lim, dt):
     """ArduPilot's square-root controller: p * error near zero, sqrt(2 a |e|) far out, no overshoot in dt."""
-    mag = np.abs(error)
+    mag = abs(error)
     linear_dist = second_ord_lim / (p * p)
-    far = np.sign(error) * np.sqrt(2.0 * second_ord_lim * np.maximum(mag - 0.5 * linear_dist, 0.0))
-    out = np.where(mag > linear_dist, far, p * error)
+    if mag > linear_dist:
+        out = math.copysign(math.sqrt(2.0 * second_ord_lim * max(mag - 0.5 * linear_dist, 0.0)), error)
+    else:
+        out = p * error
     return _clip(out, -mag / dt, mag / dt)
 
 
-def _sqrt_rate_bias(error: np.ndarray, rate_cmd: np.ndarray, rate: np.ndarray, p: float, lim: float) -> np.ndarray:
+@njit(cache=True, inline="always")
+def _sqrt_rate_bias(error, rate_cmd, rate, p, lim):
     """How fast sqrt_controller's output is changing while closing at `rate` (its chain rule).
 
     Adding it (divided by the inner gain) to the command cancels the inner loop's lag, which is
     what lets the jerk-limited trajectory stop on the target instead of overshooting.
     """
-    linear_dist = lim / (p * p)
-    slope = np.where(np.abs(error) <= linear_dist, p, lim / np.maximum(np.abs(rate_cmd), 1e-9))
-    return np.where(rate_cmd * rate > 0.0, -slope * rate, 0.0)
+    if rate_cmd * rate <= 0.0:
+        return 0.0
+    slope = p if abs(error) <= lim / (p * p) else lim / max(abs(rate_cmd), 1e-9)
+    return -slope * rate
 
 
-def _clip(x: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
-    # np.clip costs twice as much on small arrays
-    return np.minimum(np.maximum(x, lo), hi)
+@njit(cache=True, inline="always")
+def _clip(x, lo, hi):
+    return min(max(x, lo), hi)  # lo > hi gives hi, as the mixer's headroom needs
 
 
-def _norm2(v: np.ndarray) -> np.ndarray:
-    """Lengths of the rows of an (N, 2) array."""
-    return np.hypot(v[:, 0], v[:, 1])
+@njit(cache=True, inline="always")
+def _limit2(x, y, limit):
+    """(x, y) shortened to at most `limit`."""
+    scale = min(1.0, limit / max(math.hypot(x, y), 1e-12))
+    return x * scale, y * scale
 
 
-def _limit_norm(v: np.ndarray, limit: np.ndarray | float) -> np.ndarray:
-    """Rows of an (N, 2) array shortened to at most `limit`."""
-    scale = np.minimum(1.0, limit / np.maximum(_norm2(v), 1e-12))
-    return v * scale[:, None]
-
-
-def _wrap_pi(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+@njit(cache=True, inline="always")
+def _wrap_pi(a):
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class CascadedController:
@@ -128,17 +140,15 @@ class CascadedController:
         self.n = n
         self.params = params
         self.gains = gains or Gains()
-        self._inertia = np.asarray(params.inertia)
-        g = self.gains
-        self._kp_angle = np.array([g.ang_rp_p, g.ang_rp_p, g.ang_y_p])
-        self._kp_rate = np.array([g.rate_rp_p, g.rate_rp_p, g.rate_y_p])
-        self._ki_rate = np.array([g.rate_rp_i, g.rate_rp_i, g.rate_y_i])
         # mixer scales: motor command per N m of torque (thrust is linear in the command)
         thrust_per_cmd = params.k_thrust * params.w_max**2
-        self._cmd_per_roll = 1.0 / (params.arm_length * thrust_per_cmd * np.sum(ROLL_ARM**2))
-        self._cmd_per_pitch = 1.0 / (params.arm_length * thrust_per_cmd * np.sum(PITCH_ARM**2))
-        self._cmd_per_yaw = 1.0 / (params.k_torque / params.k_thrust * thrust_per_cmd * np.sum(MOTOR_SPIN**2))
+        cmd_per_roll = 1.0 / (params.arm_length * thrust_per_cmd * np.sum(ROLL_ARM**2))
+        cmd_per_pitch = 1.0 / (params.arm_length * thrust_per_cmd * np.sum(PITCH_ARM**2))
+        cmd_per_yaw = 1.0 / (params.k_torque / params.k_thrust * thrust_per_cmd * np.sum(MOTOR_SPIN**2))
         self.hover_throttle = params.hover_throttle
+        self._vehicle = (params.idle_fraction, self.hover_throttle, *params.inertia,
+                         float(cmd_per_roll), float(cmd_per_pitch), float(cmd_per_yaw))  # fmt: skip
+        self._gains = tuple(float(getattr(self.gains, name)) for name in _GAIN_ORDER)
         # the kinematic target
         self.pos_s = np.zeros((n, 3))
         self.vel_s = np.zeros((n, 3))
@@ -151,220 +161,224 @@ class CascadedController:
         self.rate_i = np.zeros((n, 3))
         self._started = False
 
-    # --- state resets ---------------------------------------------------------------------------
-
-    def _reset_xy(self, mask: np.ndarray, truth: FleetTruth) -> None:
-        if not mask.any():
-            return
-        self.pos_s[mask, :2] = truth.pos[mask, :2]
-        self.vel_s[mask, :2] = truth.vel[mask, :2]
-        self.acc_s[mask, :2] = 0.0
-        self.vel_i[mask, :2] = 0.0
-
-    def _reset_z(self, mask: np.ndarray, truth: FleetTruth) -> None:
-        if not mask.any():
-            return
-        self.pos_s[mask, 2] = truth.pos[mask, 2]
-        self.vel_s[mask, 2] = truth.vel[mask, 2]
-        self.acc_s[mask, 2] = 0.0
-        self.vel_i[mask, 2] = 0.0
-
-    # --- 1. kinematic target ----------------------------------------------------------------------
-
-    def _shape_xy(self, targets: FleetTargets, limits: ControlLimits, dt: float) -> None:
-        g = self.gains
-        k_v = g.jerk_xy / limits.max_accel_xy
-        amax = limits.max_accel_xy
-        vel_ff = _limit_norm(targets.vel[:, :2], limits.max_speed_xy)
-        pos_s, vel_s = self.pos_s[:, :2], self.vel_s[:, :2]
-
-        position = targets.horizontal == _H_POSITION
-        acc_target = np.zeros((self.n, 2))
-        # Each branch runs only when some vehicle needs it: fleets mostly fly one mode at a time.
-        if position.any():
-            # a velocity correction towards the target position on top of the feed-forward
-            err = targets.pos[:, :2] - pos_s
-            dist = _norm2(err)
-            unit = err / np.maximum(dist, 1e-12)[:, None]
-            corr = sqrt_controller(dist, k_v, amax, dt)
-            closing = np.einsum("ni,ni->n", vel_s - vel_ff, unit)
-            corr = np.minimum(corr + _sqrt_rate_bias(dist, corr, closing, k_v, amax) / k_v, limits.max_speed_xy)
-            vel_pos = _limit_norm(vel_ff + unit * corr[:, None], limits.max_speed_xy)
-            acc_target = _limit_norm((vel_pos - vel_s) * np.asarray(k_v)[..., None], amax)  # k_v: scalar or (N,)
-        if not position.all():
-            # the square-root controller on the velocity error eases into and out of the ramp
-            verr = vel_ff - vel_s
-            vmag = _norm2(verr)
-            acc_vel = verr * (sqrt_controller(vmag, k_v, g.jerk_xy, dt) / np.maximum(vmag, 1e-12))[:, None]
-            acc_target = np.where(position[:, None], acc_target, _limit_norm(acc_vel, amax))
-        acc = self.acc_s[:, :2] + _limit_norm(acc_target - self.acc_s[:, :2], g.jerk_xy * dt)
-        self.acc_s[:, :2] = acc
-        self.pos_s[:, :2] += vel_s * dt + 0.5 * acc * dt * dt
-        self.vel_s[:, :2] = _limit_norm(vel_s + acc * dt, limits.max_speed_xy)
-
-    def _shape_z(self, targets: FleetTargets, limits: ControlLimits, dt: float) -> None:
-        g = self.gains
-        amax = limits.max_accel_z
-        k_v = g.jerk_z / amax
-        vmin, vmax = -limits.max_speed_up, limits.max_speed_down  # NED: up is negative
-        vel_ff = _clip(targets.vel[:, 2], vmin, vmax)
-        pos_s, vel_s = self.pos_s[:, 2], self.vel_s[:, 2]
-
-        position = targets.vertical == _V_POSITION
-        acc_target = np.zeros(self.n)
-        if position.any():
-            err = targets.pos[:, 2] - pos_s
-            corr = sqrt_controller(err, k_v, amax, dt)
-            corr = corr + _sqrt_rate_bias(err, corr, vel_s - vel_ff, k_v, amax) / k_v
-            vel_pos = _clip(vel_ff + corr, vmin, vmax)
-            acc_target = _clip((vel_pos - vel_s) * k_v, -amax, amax)
-        if not position.all():
-            acc_vel = _clip(sqrt_controller(vel_ff - vel_s, k_v, g.jerk_z, dt), -amax, amax)
-            acc_target = np.where(position, acc_target, acc_vel)
-        acc = self.acc_s[:, 2] + _clip(acc_target - self.acc_s[:, 2], -g.jerk_z * dt, g.jerk_z * dt)
-        self.acc_s[:, 2] = acc
-        self.pos_s[:, 2] += vel_s * dt + 0.5 * acc * dt * dt
-        self.vel_s[:, 2] = _clip(vel_s + acc * dt, vmin, vmax)
-
-    def _shape_yaw(self, targets: FleetTargets, limits: ControlLimits, yaw: np.ndarray, dt: float) -> None:
-        g = self.gains
-        rmax = limits.max_yaw_rate
-        hold = sqrt_controller(_wrap_pi(targets.yaw - self.yaw_s), g.ang_y_p, g.yaw_accel_max, dt)
-        request = _clip(np.where(targets.yaw_hold, hold, targets.yaw_rate), -rmax, rmax)
-        # ArduPilot's input shaping: approach the requested rate with time constant ATC_INPUT_TC,
-        # never faster than the yaw acceleration limit; easing in keeps the motor lag from overshooting
-        accel = _clip((request - self.yaw_rate_s) / g.input_tc, -g.yaw_accel_max, g.yaw_accel_max)
-        rate = _clip(self.yaw_rate_s + accel * dt, -rmax, rmax)
-        self.yaw_accel_s = (rate - self.yaw_rate_s) / dt
-        self.yaw_rate_s = rate
-        lag = _clip(_wrap_pi(self.yaw_s + self.yaw_rate_s * dt - yaw), -g.yaw_err_max, g.yaw_err_max)
-        self.yaw_s = _wrap_pi(yaw + lag)
-
-    # --- the update -------------------------------------------------------------------------------
-
     def update(self, truth: FleetTruth, targets: FleetTargets, limits: ControlLimits, dt: float) -> np.ndarray:
         """Motor commands (N, 4) in 0..1 for this physics step."""
-        g, p = self.gains, self.params
-        n = self.n
-        motors = np.asarray(targets.motors)
-        flying = motors == _FLYING
-        airborne = flying & ~truth.on_ground
-        q = truth.quat
-        yaw = np.arctan2(2.0 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1.0 - 2.0 * (q[:, 2] ** 2 + q[:, 3] ** 2))
+        f64, out = np.float64, np.empty((self.n, 4))
+        per_vehicle = np.empty((self.n, len(_LIMIT_ORDER)))  # a limit is one number or one per vehicle
+        for j, name in enumerate(_LIMIT_ORDER):
+            per_vehicle[:, j] = getattr(limits, name)
+        _update_rows(
+            self._started, self._gains, self._vehicle, per_vehicle, dt,
+            np.ascontiguousarray(truth.pos, f64), np.ascontiguousarray(truth.vel, f64),
+            np.ascontiguousarray(truth.quat, f64), np.ascontiguousarray(truth.omega, f64),
+            np.ascontiguousarray(truth.on_ground, np.bool_),
+            np.ascontiguousarray(targets.motors, np.int64), np.ascontiguousarray(targets.horizontal, np.int64),
+            np.ascontiguousarray(targets.vertical, np.int64), np.ascontiguousarray(targets.pos, f64),
+            np.ascontiguousarray(targets.vel, f64), np.ascontiguousarray(targets.yaw_hold, np.bool_),
+            np.ascontiguousarray(targets.yaw, f64), np.ascontiguousarray(targets.yaw_rate, f64),
+            np.ascontiguousarray(targets.throttle, f64),
+            self.pos_s, self.vel_s, self.acc_s, self.yaw_s, self.yaw_rate_s, self.yaw_accel_s,
+            self.vel_i, self.rate_i, out,
+        )  # fmt: skip
+        self._started = True
+        return out
+
+
+_GAIN_ORDER = tuple(f.name for f in dataclasses.fields(Gains))
+assert _GAIN_ORDER == (  # _update_rows unpacks them in this order
+    "jerk_xy", "jerk_z", "pos_xy_p", "vel_xy_p", "vel_xy_i", "vel_xy_imax", "pos_z_p", "vel_z_p", "vel_z_i",
+    "vel_z_imax", "leash_xy", "leash_z", "ang_rp_p", "ang_y_p", "rate_rp_max", "rate_rp_p", "rate_rp_i",
+    "rate_y_p", "rate_y_i", "rate_imax", "yaw_accel_max", "input_tc", "yaw_err_max", "min_lift",
+)  # fmt: skip
+_LIMIT_ORDER = tuple(f.name for f in dataclasses.fields(ControlLimits))
+assert _LIMIT_ORDER == (
+    "max_speed_xy", "max_speed_up", "max_speed_down", "max_accel_xy", "max_accel_z", "max_tilt", "max_yaw_rate",
+)  # fmt: skip
+
+
+@njit(cache=True)
+def _update_rows(started, gains, vehicle, limits, dt, t_pos, t_vel, t_quat, t_omega, t_ground,
+                 motors, horizontal, vertical, r_pos, r_vel, r_yaw_hold, r_yaw, r_yaw_rate, r_throttle,
+                 pos_s, vel_s, acc_s, yaw_s, yaw_rate_s, yaw_accel_s, vel_i, rate_i, out):  # fmt: skip
+    (jerk_xy, jerk_z, pos_xy_p, vel_xy_p, vel_xy_i, vel_xy_imax, pos_z_p, vel_z_p, vel_z_i, vel_z_imax,
+     leash_xy, leash_z, ang_rp_p, ang_y_p, rate_rp_max, rate_rp_p, rate_rp_i, rate_y_p, rate_y_i, rate_imax,
+     yaw_accel_max, input_tc, yaw_err_max, min_lift) = gains  # fmt: skip
+    u_min, hover, ixx, iyy, izz, cmd_per_roll, cmd_per_pitch, cmd_per_yaw = vehicle
+    kp_angle = (ang_rp_p, ang_rp_p, ang_y_p)
+    kp_rate = (rate_rp_p, rate_rp_p, rate_y_p)
+    ki_rate = (rate_rp_i, rate_rp_i, rate_y_i)
+    inertia = (ixx, iyy, izz)
+    for i in range(t_pos.shape[0]):
+        max_speed_xy, max_speed_up, max_speed_down = limits[i, 0], limits[i, 1], limits[i, 2]
+        max_accel_xy, max_accel_z, max_tilt, max_yaw_rate = limits[i, 3], limits[i, 4], limits[i, 5], limits[i, 6]
+        flying = motors[i] == _FLYING
+        airborne = flying and not t_ground[i]
+        level = horizontal[i] == _H_LEVEL
+        throttle_mode = vertical[i] == _V_THROTTLE
+        qw, qx, qy, qz = t_quat[i, 0], t_quat[i, 1], t_quat[i, 2], t_quat[i, 3]
+        yaw = quat_yaw(qw, qx, qy, qz)
         # the earth's down axis in body axes (the last row of body -> NED): heading rate feed-forward and tilt
-        down_b = np.empty((n, 3))
-        down_b[:, 0] = 2.0 * (q[:, 1] * q[:, 3] - q[:, 0] * q[:, 2])
-        down_b[:, 1] = 2.0 * (q[:, 2] * q[:, 3] + q[:, 0] * q[:, 1])
-        down_b[:, 2] = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)
+        down_b = (2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy))
 
         # Outside flight everything follows the vehicle, so entering flight is bumpless.
-        if not self._started:
-            self._reset_xy(np.ones(n, dtype=bool), truth)
-            self._reset_z(np.ones(n, dtype=bool), truth)
-            self.yaw_s = yaw.copy()
-            self._started = True
-        level = targets.horizontal == _H_LEVEL
-        self._reset_xy(~airborne | level, truth)
-        self._reset_z(~flying | (targets.vertical == _V_THROTTLE), truth)
-        grounded = ~airborne
-        if grounded.any():
-            self.yaw_s = np.where(grounded, yaw, self.yaw_s)
-            self.yaw_rate_s[grounded] = 0.0
-            self.rate_i[grounded] = 0.0
-            self.vel_i[grounded] = 0.0
+        if not started:
+            yaw_s[i] = yaw
+        if not started or not airborne or level:
+            for j in range(2):
+                pos_s[i, j], vel_s[i, j], acc_s[i, j], vel_i[i, j] = t_pos[i, j], t_vel[i, j], 0.0, 0.0
+        if not started or not flying or throttle_mode:
+            pos_s[i, 2], vel_s[i, 2], acc_s[i, 2], vel_i[i, 2] = t_pos[i, 2], t_vel[i, 2], 0.0, 0.0
+        if not airborne:
+            yaw_s[i], yaw_rate_s[i] = yaw, 0.0
+            for j in range(3):
+                rate_i[i, j] = vel_i[i, j] = 0.0
 
-        self._shape_xy(targets, limits, dt)
-        self._shape_z(targets, limits, dt)
-        self._shape_yaw(targets, limits, yaw, dt)
+        # --- 1. kinematic target: horizontal ------------------------------------------------------
+        k_v, amax = jerk_xy / max_accel_xy, max_accel_xy
+        ffx, ffy = _limit2(r_vel[i, 0], r_vel[i, 1], max_speed_xy)
+        vsx, vsy = vel_s[i, 0], vel_s[i, 1]
+        if horizontal[i] == _H_POSITION:
+            # a velocity correction towards the target position on top of the feed-forward
+            ex, ey = r_pos[i, 0] - pos_s[i, 0], r_pos[i, 1] - pos_s[i, 1]
+            dist = math.hypot(ex, ey)
+            ux, uy = ex / max(dist, 1e-12), ey / max(dist, 1e-12)
+            corr = sqrt_controller(dist, k_v, amax, dt)
+            closing = (vsx - ffx) * ux + (vsy - ffy) * uy
+            corr = min(corr + _sqrt_rate_bias(dist, corr, closing, k_v, amax) / k_v, max_speed_xy)
+            vpx, vpy = _limit2(ffx + ux * corr, ffy + uy * corr, max_speed_xy)
+            atx, aty = _limit2((vpx - vsx) * k_v, (vpy - vsy) * k_v, amax)
+        else:
+            # the square-root controller on the velocity error eases into and out of the ramp
+            ex, ey = ffx - vsx, ffy - vsy
+            vmag = math.hypot(ex, ey)
+            scale = sqrt_controller(vmag, k_v, jerk_xy, dt) / max(vmag, 1e-12)
+            atx, aty = _limit2(ex * scale, ey * scale, amax)
+        dax, day = _limit2(atx - acc_s[i, 0], aty - acc_s[i, 1], jerk_xy * dt)
+        ax, ay = acc_s[i, 0] + dax, acc_s[i, 1] + day
+        acc_s[i, 0], acc_s[i, 1] = ax, ay
+        pos_s[i, 0] += vsx * dt + 0.5 * ax * dt * dt
+        pos_s[i, 1] += vsy * dt + 0.5 * ay * dt * dt
+        vel_s[i, 0], vel_s[i, 1] = _limit2(vsx + ax * dt, vsy + ay * dt, max_speed_xy)
+
+        # --- 1. kinematic target: vertical --------------------------------------------------------
+        amax = max_accel_z
+        k_v = jerk_z / amax
+        vmin, vmax = -max_speed_up, max_speed_down  # NED: up is negative
+        vel_ff = _clip(r_vel[i, 2], vmin, vmax)
+        vsz = vel_s[i, 2]
+        if vertical[i] == _V_POSITION:
+            err = r_pos[i, 2] - pos_s[i, 2]
+            corr = sqrt_controller(err, k_v, amax, dt)
+            corr = corr + _sqrt_rate_bias(err, corr, vsz - vel_ff, k_v, amax) / k_v
+            acc_target = _clip((_clip(vel_ff + corr, vmin, vmax) - vsz) * k_v, -amax, amax)
+        else:
+            acc_target = _clip(sqrt_controller(vel_ff - vsz, k_v, jerk_z, dt), -amax, amax)
+        az = acc_s[i, 2] + _clip(acc_target - acc_s[i, 2], -jerk_z * dt, jerk_z * dt)
+        acc_s[i, 2] = az
+        pos_s[i, 2] += vsz * dt + 0.5 * az * dt * dt
+        vel_s[i, 2] = _clip(vsz + az * dt, vmin, vmax)
+
+        # --- 1. kinematic target: heading ---------------------------------------------------------
+        hold = sqrt_controller(_wrap_pi(r_yaw[i] - yaw_s[i]), ang_y_p, yaw_accel_max, dt)
+        request = _clip(hold if r_yaw_hold[i] else r_yaw_rate[i], -max_yaw_rate, max_yaw_rate)
+        # ArduPilot's input shaping: approach the requested rate with time constant ATC_INPUT_TC,
+        # never faster than the yaw acceleration limit; easing in keeps the motor lag from overshooting
+        accel = _clip((request - yaw_rate_s[i]) / input_tc, -yaw_accel_max, yaw_accel_max)
+        rate = _clip(yaw_rate_s[i] + accel * dt, -max_yaw_rate, max_yaw_rate)
+        yaw_accel_s[i] = (rate - yaw_rate_s[i]) / dt
+        yaw_rate_s[i] = rate
+        lag = _clip(_wrap_pi(yaw_s[i] + rate * dt - yaw), -yaw_err_max, yaw_err_max)
+        yaw_s[i] = _wrap_pi(yaw + lag)
+
         # On the ground the vertical target may climb but not dig in.
-        sunk = flying & truth.on_ground & (self.pos_s[:, 2] >= truth.pos[:, 2])
-        if sunk.any():
-            self.pos_s[sunk, 2] = truth.pos[sunk, 2]
-            self.vel_s[sunk, 2] = np.minimum(self.vel_s[sunk, 2], 0.0)
-            self.acc_s[sunk, 2] = np.minimum(self.acc_s[sunk, 2], 0.0)
+        sunk = flying and t_ground[i] and pos_s[i, 2] >= t_pos[i, 2]
+        if sunk:
+            pos_s[i, 2] = t_pos[i, 2]
+            vel_s[i, 2] = min(vel_s[i, 2], 0.0)
+            acc_s[i, 2] = min(acc_s[i, 2], 0.0)
 
-        # --- 2. position P, velocity PI ----------------------------------------------------------
-        pos_err = self.pos_s - truth.pos
-        pos_err[:, :2] = _limit_norm(pos_err[:, :2], g.leash_xy)
-        pos_err[:, 2] = _clip(pos_err[:, 2], -g.leash_z, g.leash_z)
-        self.pos_s = truth.pos + pos_err
-        vel_cmd = self.vel_s.copy()
-        vel_cmd[:, :2] += g.pos_xy_p * pos_err[:, :2]
-        vel_cmd[:, 2] += g.pos_z_p * pos_err[:, 2]
-        vel_err = vel_cmd - truth.vel
-        acc_cmd = self.acc_s.copy()
-        acc_cmd[:, :2] += g.vel_xy_p * vel_err[:, :2] + self.vel_i[:, :2]
-        acc_cmd[:, 2] += g.vel_z_p * vel_err[:, 2] + self.vel_i[:, 2]
+        # --- 2. position P, velocity PI -------------------------------------------------------------
+        pex, pey = _limit2(pos_s[i, 0] - t_pos[i, 0], pos_s[i, 1] - t_pos[i, 1], leash_xy)
+        pez = _clip(pos_s[i, 2] - t_pos[i, 2], -leash_z, leash_z)
+        pos_s[i, 0], pos_s[i, 1], pos_s[i, 2] = t_pos[i, 0] + pex, t_pos[i, 1] + pey, t_pos[i, 2] + pez
+        vex = vel_s[i, 0] + pos_xy_p * pex - t_vel[i, 0]
+        vey = vel_s[i, 1] + pos_xy_p * pey - t_vel[i, 1]
+        vez = vel_s[i, 2] + pos_z_p * pez - t_vel[i, 2]
+        acx = acc_s[i, 0] + (vel_xy_p * vex + vel_i[i, 0])
+        acy = acc_s[i, 1] + (vel_xy_p * vey + vel_i[i, 1])
+        acz = acc_s[i, 2] + (vel_z_p * vez + vel_i[i, 2])
 
-        # --- 3. thrust vector ---------------------------------------------------------------------
-        throttle_mode = targets.vertical == _V_THROTTLE
-        lift = np.maximum(GRAVITY - acc_cmd[:, 2], g.min_lift * GRAVITY)  # upward specific force
-        lift_att = np.where(throttle_mode, GRAVITY, lift)  # the pilot's throttle: lean as if in balance
-        acc_xy_max = lift_att * np.tan(limits.max_tilt)
-        acc_xy = np.where(level[:, None], 0.0, _limit_norm(acc_cmd[:, :2], acc_xy_max))
-        xy_saturated = _norm2(acc_cmd[:, :2]) > acc_xy_max
+        # --- 3. thrust vector -----------------------------------------------------------------------
+        lift = max(GRAVITY - acz, min_lift * GRAVITY)  # upward specific force
+        lift_att = GRAVITY if throttle_mode else lift  # the pilot's throttle: lean as if in balance
+        acc_xy_max = lift_att * math.tan(max_tilt)
+        if level:
+            axy_x = axy_y = 0.0
+        else:
+            axy_x, axy_y = _limit2(acx, acy, acc_xy_max)
+        xy_saturated = math.hypot(acx, acy) > acc_xy_max
+        cos_tilt = max(down_b[2], 0.5)  # ArduPilot's angle boost, capped at 60 degrees
+        collective = r_throttle[i] if throttle_mode else hover * lift / GRAVITY / cos_tilt
+        if sunk:
+            # landed and not asked to climb: spool down to idle as ArduCopter's land detector does,
+            # instead of balancing the weight exactly and hopping on rounding errors
+            collective = u_min
 
-        cos_tilt = np.maximum(down_b[:, 2], 0.5)  # ArduPilot's angle boost, capped at 60 degrees
-        collective = np.where(throttle_mode, targets.throttle, self.hover_throttle * lift / GRAVITY / cos_tilt)
-        # landed and not asked to climb: spool down to idle as ArduCopter's land detector does,
-        # instead of balancing the weight exactly and hopping on rounding errors
-        collective = np.where(sunk, p.idle_fraction, collective)
+        # --- 4. attitude and rates ------------------------------------------------------------------
+        cy, sy = math.cos(yaw_s[i]), math.sin(yaw_s[i])
+        acc_fwd = axy_x * cy + axy_y * sy
+        acc_right = -axy_x * sy + axy_y * cy
+        pitch_t = math.atan(-acc_fwd / lift_att)
+        roll_t = math.atan(acc_right * math.cos(pitch_t) / lift_att)
+        tw, tx, ty, tz = euler_to_quat(roll_t, pitch_t, yaw_s[i])
+        ew, ex_, ey_, ez = quat_mul(qw, -qx, -qy, -qz, tw, tx, ty, tz)
+        if ew < 0.0:  # the short way round
+            ew, ex_, ey_, ez = -ew, -ex_, -ey_, -ez
+        vec_norm = math.sqrt(ex_ * ex_ + ey_ * ey_ + ez * ez)
+        to_angle = 2.0 * math.atan2(vec_norm, ew) / max(vec_norm, 1e-12)
+        att_err = (ex_ * to_angle, ey_ * to_angle, ez * to_angle)  # body rotation vector
+        rate_err = np.empty(3)
+        torque = np.empty(3)
+        for j in range(3):
+            cmd = att_err[j] * kp_angle[j] + down_b[j] * yaw_rate_s[i]  # heading rate, earth down axis in body
+            cmd = _clip(cmd, -rate_rp_max, rate_rp_max) if j < 2 else _clip(cmd, -max_yaw_rate, max_yaw_rate)
+            rate_err[j] = cmd - t_omega[i, j]
+            # the heading's angular acceleration as feed-forward, so the I term need not learn the ramps
+            ang_acc = kp_rate[j] * rate_err[j] + rate_i[i, j] + down_b[j] * yaw_accel_s[i]
+            torque[j] = 0.0 if sunk else ang_acc * inertia[j]  # spooled down on the ground: nothing to steer
 
-        # --- 4. attitude and rates ---------------------------------------------------------------
-        cy, sy = np.cos(self.yaw_s), np.sin(self.yaw_s)
-        acc_fwd = acc_xy[:, 0] * cy + acc_xy[:, 1] * sy
-        acc_right = -acc_xy[:, 0] * sy + acc_xy[:, 1] * cy
-        pitch_t = np.arctan(-acc_fwd / lift_att)
-        roll_t = np.arctan(acc_right * np.cos(pitch_t) / lift_att)
-        q_t = quat_from_euler(roll_t, pitch_t, self.yaw_s)
-        q_conj = truth.quat * np.array([1.0, -1.0, -1.0, -1.0])
-        q_err = quat_multiply(q_conj, q_t)
-        q_err *= np.where(q_err[:, :1] < 0.0, -1.0, 1.0)  # the short way round
-        vec_norm = np.sqrt(np.einsum("ni,ni->n", q_err[:, 1:], q_err[:, 1:]))
-        angle = 2.0 * np.arctan2(vec_norm, q_err[:, 0])
-        att_err = q_err[:, 1:] * (angle / np.maximum(vec_norm, 1e-12))[:, None]  # body rotation vector
-
-        rate_cmd = att_err * self._kp_angle
-        rate_cmd += down_b * self.yaw_rate_s[:, None]  # heading rate, earth down axis in body
-        rate_cmd[:, :2] = _clip(rate_cmd[:, :2], -g.rate_rp_max, g.rate_rp_max)
-        rate_cmd[:, 2] = _clip(rate_cmd[:, 2], -limits.max_yaw_rate, limits.max_yaw_rate)
-        rate_err = rate_cmd - truth.omega
-        # the heading's angular acceleration as feed-forward, so the I term need not learn the ramps
-        ang_acc = self._kp_rate * rate_err + self.rate_i + down_b * self.yaw_accel_s[:, None]
-        torque = ang_acc * self._inertia
-        torque[sunk] = 0.0  # spooled down on the ground: nothing to steer
-
-        # --- 5. mixer ------------------------------------------------------------------------------
-        u_min = p.idle_fraction
-        roll_cmd, pitch_cmd = torque[:, 0] * self._cmd_per_roll, torque[:, 1] * self._cmd_per_pitch
-        rp = np.outer(roll_cmd, ROLL_ARM) + np.outer(pitch_cmd, PITCH_ARM)
-        span = rp.max(axis=1) - rp.min(axis=1)
-        rp_scale = np.minimum(1.0, (1.0 - u_min) / np.maximum(span, 1e-12))
-        rp *= rp_scale[:, None]
-        thr = _clip(collective, u_min - rp.min(axis=1), 1.0 - rp.max(axis=1))
-        base = thr[:, None] + rp
-        ccw = MOTOR_SPIN > 0
-        up_room = np.where(ccw, 1.0 - base, base - u_min).min(axis=1)
-        down_room = np.where(ccw, base - u_min, 1.0 - base).min(axis=1)
-        yaw_cmd = torque[:, 2] * self._cmd_per_yaw
+        # --- 5. mixer -------------------------------------------------------------------------------
+        roll_cmd, pitch_cmd = torque[0] * cmd_per_roll, torque[1] * cmd_per_pitch
+        rp = np.empty(4)
+        for m in range(4):
+            rp[m] = roll_cmd * ROLL_ARM_T[m] + pitch_cmd * PITCH_ARM_T[m]
+        rp_scale = min(1.0, (1.0 - u_min) / max(rp.max() - rp.min(), 1e-12))
+        rp *= rp_scale
+        thr = _clip(collective, u_min - rp.min(), 1.0 - rp.max())
+        up_room = down_room = math.inf
+        for m in range(4):
+            base = thr + rp[m]
+            ccw = SPIN_T[m] > 0
+            up_room = min(up_room, 1.0 - base if ccw else base - u_min)
+            down_room = min(down_room, base - u_min if ccw else 1.0 - base)
+        yaw_cmd = torque[2] * cmd_per_yaw
         yaw_out = _clip(yaw_cmd, -down_room, up_room)
-        out = base + np.outer(yaw_out, MOTOR_SPIN)
+        for m in range(4):
+            if motors[i] == _IDLE:
+                out[i, m] = u_min
+            elif flying:
+                out[i, m] = _clip(thr + rp[m] + yaw_out * SPIN_T[m], 0.0, 1.0)
+            else:
+                out[i, m] = 0.0
 
-        # --- integrators: only in the air, and frozen where their output is being cut off ---------
-        grow_xy = airborne & ~xy_saturated & ~level
-        self.vel_i[:, :2] = np.where(
-            grow_xy[:, None],
-            _limit_norm(self.vel_i[:, :2] + g.vel_xy_i * vel_err[:, :2] * dt, g.vel_xy_imax),
-            self.vel_i[:, :2],
-        )
-        grow_z = airborne & ~throttle_mode & (np.abs(thr - collective) < 1e-9)
-        vel_i_z = _clip(self.vel_i[:, 2] + g.vel_z_i * vel_err[:, 2] * dt, -g.vel_z_imax, g.vel_z_imax)
-        self.vel_i[:, 2] = np.where(grow_z, vel_i_z, self.vel_i[:, 2])
-        rp_free = airborne & (rp_scale >= 1.0)
-        grow_rate = np.column_stack((rp_free, rp_free, airborne & (np.abs(yaw_out - yaw_cmd) < 1e-12)))
-        rate_i = _clip(self.rate_i + self._ki_rate * rate_err * dt, -g.rate_imax, g.rate_imax)
-        self.rate_i = np.where(grow_rate, rate_i, self.rate_i)
-
-        out = np.where(flying[:, None], out, 0.0)
-        out = np.where((motors == _IDLE)[:, None], u_min, out)
-        return _clip(out, 0.0, 1.0)
+        # --- integrators: only in the air, and frozen where their output is being cut off -----------
+        if airborne and not xy_saturated and not level:
+            vel_i[i, 0], vel_i[i, 1] = _limit2(vel_i[i, 0] + vel_xy_i * vex * dt, vel_i[i, 1] + vel_xy_i * vey * dt,
+                                               vel_xy_imax)  # fmt: skip
+        if airborne and not throttle_mode and abs(thr - collective) < 1e-9:
+            vel_i[i, 2] = _clip(vel_i[i, 2] + vel_z_i * vez * dt, -vel_z_imax, vel_z_imax)
+        rp_free = airborne and rp_scale >= 1.0
+        for j in range(3):
+            grow = rp_free if j < 2 else airborne and abs(yaw_out - yaw_cmd) < 1e-12
+            if grow:
+                rate_i[i, j] = _clip(rate_i[i, j] + ki_rate[j] * rate_err[j] * dt, -rate_imax, rate_imax)

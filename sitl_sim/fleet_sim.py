@@ -32,6 +32,19 @@ AUTOPILOT_HZ = 50
 TELEMETRY_HZ = 50
 
 
+def compile_kernels() -> None:
+    """Compile the physics and controller kernels, or load them from numba's cache beside the
+    sources: done once at install (`sitl-sim compile`) and at the start of a test session, so
+    that N SITL processes started together do not each spend seconds compiling."""
+    from .control import CascadedController
+    from .physics import load_params, step
+
+    params = load_params()
+    truth = FleetTruth.at_rest(1)
+    cmd = CascadedController(1, params).update(truth, FleetTargets.idle(1), ControlLimits(), 1.0 / CONTROL_HZ)
+    step(truth, cmd, 1.0 / PHYSICS_HZ, params)
+
+
 @dataclass(frozen=True)
 class VehicleSpec:
     instance: int

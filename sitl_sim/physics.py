@@ -24,12 +24,14 @@ w = w_max * sqrt(command). 0 stops the rotor; idle_fraction is the armed idle.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
+from numba import njit
 
 from sitl_sim.types import FleetTruth
 
@@ -45,6 +47,8 @@ MOTOR_SPIN = np.array([1.0, 1.0, -1.0, -1.0])
 # r x F = (-y T, x T, 0), so rotors on the left roll right and rotors in front pitch the nose up.
 ROLL_ARM = -MOTOR_XY[:, 1]
 PITCH_ARM = MOTOR_XY[:, 0]
+# The same as tuples: the compiled kernels freeze them as constants and can be cached on disk.
+SPIN_T, ROLL_ARM_T, PITCH_ARM_T = (tuple(a.tolist()) for a in (MOTOR_SPIN, ROLL_ARM, PITCH_ARM))
 
 
 @dataclass(frozen=True)
@@ -124,58 +128,51 @@ def load_params(path: str | Path | None = None) -> QuadParams:
     return QuadParams(**values)  # type: ignore[arg-type]
 
 
-# --- quaternion helpers, (N, 4) w x y z, shared with the controller ---------------------------
+# --- quaternion helpers: scalar kernels (compiled, shared with the controller) and row-wise wrappers --
 
 
-def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotation matrices body -> NED."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    r = np.empty((q.shape[0], 3, 3))
-    r[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    r[:, 0, 1] = 2 * (x * y - w * z)
-    r[:, 0, 2] = 2 * (x * z + w * y)
-    r[:, 1, 0] = 2 * (x * y + w * z)
-    r[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    r[:, 1, 2] = 2 * (y * z - w * x)
-    r[:, 2, 0] = 2 * (x * z - w * y)
-    r[:, 2, 1] = 2 * (y * z + w * x)
-    r[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return r
+@njit(cache=True, inline="always")
+def quat_mul(aw, ax, ay, az, bw, bx, by, bz):
+    """Hamilton product a * b of two quaternions given by their components."""
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
 
 
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b, row by row."""
-    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
-    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    out = np.empty((a.shape[0], 4))
-    out[:, 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[:, 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[:, 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[:, 3] = aw * bz + ax * by - ay * bx + az * bw
-    return out
+@njit(cache=True, inline="always")
+def euler_to_quat(roll, pitch, yaw):
+    """ZYX (yaw, then pitch, then roll) Euler angles to a quaternion, as ArduPilot's from_euler."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
 
 
-def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
-    """Unit quaternions of the rotations by the rotation vectors v (N, 3)."""
-    angle = np.sqrt(np.einsum("ni,ni->n", v, v))
-    out = np.empty((v.shape[0], 4))
-    out[:, 0] = np.cos(0.5 * angle)
-    # sin(a/2)/a stays finite at a = 0 through sinc
-    out[:, 1:] = v * (0.5 * np.sinc(angle / (2.0 * np.pi)))[:, None]
+@njit(cache=True, inline="always")
+def quat_yaw(w, x, y, z):
+    """The heading of a quaternion, rad clockwise from north in (-pi, pi]."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+@njit(cache=True)
+def _euler_rows(roll, pitch, yaw):
+    out = np.empty((roll.shape[0], 4))
+    for i in range(roll.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = euler_to_quat(roll[i], pitch[i], yaw[i])
     return out
 
 
 def quat_from_euler(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """ZYX (yaw, then pitch, then roll) Euler angles to quaternions, as ArduPilot's from_euler."""
-    cr, sr = np.cos(0.5 * roll), np.sin(0.5 * roll)
-    cp, sp = np.cos(0.5 * pitch), np.sin(0.5 * pitch)
-    cy, sy = np.cos(0.5 * yaw), np.sin(0.5 * yaw)
-    out = np.empty((roll.shape[0], 4))
-    out[:, 0] = cr * cp * cy + sr * sp * sy
-    out[:, 1] = sr * cp * cy - cr * sp * sy
-    out[:, 2] = cr * sp * cy + sr * cp * sy
-    out[:, 3] = cr * cp * sy - sr * sp * cy
-    return out
+    """(N, 4) quaternions of ZYX Euler angles given as (N,) arrays."""
+    return _euler_rows(*(np.asarray(a, dtype=np.float64) for a in (roll, pitch, yaw)))
 
 
 def quat_to_euler(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -192,15 +189,6 @@ def tilt_angle(q: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1.0, 1.0))
 
 
-def _level(q: np.ndarray) -> np.ndarray:
-    """The same heading with roll = pitch = 0."""
-    yaw = quat_to_euler(q)[2]
-    out = np.zeros_like(q)
-    out[:, 0] = np.cos(0.5 * yaw)
-    out[:, 3] = np.sin(0.5 * yaw)
-    return out
-
-
 # --- the step ---------------------------------------------------------------------------------
 
 
@@ -211,66 +199,106 @@ def step(
     params: QuadParams,
     wind_ned: np.ndarray | None = None,
 ) -> None:
-    """Advance every vehicle by dt (semi-implicit Euler), in place; deterministic.
+    """Advance every vehicle by dt (semi-implicit Euler); deterministic.
 
-    wind_ned is the air's velocity (N, 3) NED, m/s; None means still air.
+    wind_ned is the air's velocity (N, 3) NED, m/s; None means still air. The rotor speeds are
+    updated in place, every other field of `truth` gets a new array (a caller may hold the old).
     """
     n = truth.pos.shape[0]
-    cmd = np.clip(np.asarray(motor_cmd, dtype=float), 0.0, 1.0)
+    cmd = np.asarray(motor_cmd, dtype=np.float64)
     if cmd.shape != (n, 4):
         raise ValueError(f"motor_cmd has shape {cmd.shape}, expected ({n}, 4)")
-
-    # Exact discretisation of the first-order lag: stable for any dt.
-    w_target = params.w_max * np.sqrt(cmd)
-    truth.rotor += (w_target - truth.rotor) * (1.0 - np.exp(-dt / params.tau_motor))
-    w = truth.rotor
-    w2 = w * w
-    thrust = params.k_thrust * w2  # (N, 4)
-
-    rot = quat_to_rotmat(truth.quat)
-    air = truth.vel if wind_ned is None else truth.vel - wind_ned
-    air_b = np.einsum("nji,nj->ni", rot, air)  # R^T: NED -> body
-
-    # Forces in body FRD, without gravity: what the IMU feels.
-    force_b = -(np.asarray(params.drag_linear) + np.asarray(params.drag_quadratic) * np.abs(air_b)) * air_b
-    force_b[:, 2] -= thrust.sum(axis=1)
-    # Induced (rotor) drag: each disc sheds momentum in proportion to its speed and the in-plane airspeed.
-    force_b[:, :2] -= (params.rotor_drag * w.sum(axis=1))[:, None] * air_b[:, :2]
-    specific_b = force_b / params.mass
-    accel_ned = np.einsum("nij,nj->ni", rot, specific_b)
-    accel_ned[:, 2] += GRAVITY
-
-    torque = np.empty((n, 3))
-    torque[:, 0] = params.arm_length * thrust @ ROLL_ARM
-    torque[:, 1] = params.arm_length * thrust @ PITCH_ARM
-    torque[:, 2] = params.k_torque * w2 @ MOTOR_SPIN
+    wind = np.zeros((n, 3)) if wind_ned is None else np.asarray(wind_ned, dtype=np.float64)
+    src = [np.ascontiguousarray(a, dtype=np.float64) for a in (truth.pos, truth.vel, truth.quat, truth.omega)]
+    ground = np.ascontiguousarray(truth.on_ground, dtype=np.bool_)
+    dst = (*(np.empty_like(a) for a in src), np.empty_like(ground), np.empty((n, 3)))
     ixx, iyy, izz = params.inertia
-    p, q, r = truth.omega[:, 0], truth.omega[:, 1], truth.omega[:, 2]
-    # Euler's equations for a diagonal inertia: I w' = tau - w x I w
-    omega_dot = np.empty((n, 3))
-    omega_dot[:, 0] = (torque[:, 0] - (izz - iyy) * q * r) / ixx
-    omega_dot[:, 1] = (torque[:, 1] - (ixx - izz) * r * p) / iyy
-    omega_dot[:, 2] = (torque[:, 2] - (iyy - ixx) * p * q) / izz
+    consts = np.array(
+        [params.w_max, params.tau_motor, params.k_thrust, params.k_torque, params.arm_length, params.mass,
+         ixx, iyy, izz, *params.drag_linear, *params.drag_quadratic, params.rotor_drag]
+    )  # fmt: skip
+    _step_rows(truth.rotor, cmd, wind, dt, consts, *src, ground, *dst)
+    truth.pos, truth.vel, truth.quat, truth.omega, truth.on_ground, truth.accel_body = dst
 
-    # The ground holds a grounded vehicle until the net force points up.
-    grounded = truth.on_ground & (accel_ned[:, 2] >= 0.0)
-    flying = ~grounded
 
-    truth.omega = np.where(flying[:, None], truth.omega + omega_dot * dt, 0.0)
-    quat = quat_multiply(truth.quat, quat_from_rotvec(truth.omega * dt))
-    quat /= np.sqrt(np.einsum("ni,ni->n", quat, quat))[:, None]
-    truth.vel = np.where(flying[:, None], truth.vel + accel_ned * dt, 0.0)
-    truth.pos = truth.pos + truth.vel * dt
-    truth.accel_body = specific_b
-
-    # Touchdown (or still resting): no sinking, no bounce, no sliding, no tipping.
-    on_ground = truth.pos[:, 2] >= 0.0
-    if on_ground.any():
-        truth.pos[on_ground, 2] = 0.0
-        truth.vel[on_ground] = 0.0
-        truth.omega[on_ground] = 0.0
-        quat[on_ground] = _level(quat[on_ground])
-        # the ground's reaction makes the IMU read exactly -g on body z
-        truth.accel_body[on_ground] = (0.0, 0.0, -GRAVITY)
-    truth.quat = quat
-    truth.on_ground = on_ground
+@njit(cache=True)
+def _step_rows(rotor, cmd, wind, dt, c, pos, vel, quat, omega, ground, pos2, vel2, quat2, omega2, ground2, accel2):
+    w_max, tau, k_thrust, k_torque, arm, mass, ixx, iyy, izz = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]
+    lag = 1.0 - math.exp(-dt / tau)  # exact discretisation of the first-order lag: stable for any dt
+    for i in range(pos.shape[0]):
+        w_sum = 0.0
+        thrust = np.empty(4)
+        tz = 0.0
+        for m in range(4):
+            u = min(max(cmd[i, m], 0.0), 1.0)
+            rotor[i, m] += (w_max * math.sqrt(u) - rotor[i, m]) * lag
+            w = rotor[i, m]
+            w_sum += w
+            thrust[m] = k_thrust * w * w
+            tz += k_torque * w * w * SPIN_T[m]
+        qw, qx, qy, qz = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
+        r = np.empty((3, 3))  # body -> NED
+        r[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+        r[0, 1] = 2 * (qx * qy - qw * qz)
+        r[0, 2] = 2 * (qx * qz + qw * qy)
+        r[1, 0] = 2 * (qx * qy + qw * qz)
+        r[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+        r[1, 2] = 2 * (qy * qz - qw * qx)
+        r[2, 0] = 2 * (qx * qz - qw * qy)
+        r[2, 1] = 2 * (qy * qz + qw * qx)
+        r[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+        # forces in body FRD without gravity (what the IMU feels): drag on the airspeed, thrust up,
+        # and induced (rotor) drag: each disc sheds momentum in proportion to its speed and the in-plane airspeed
+        spec = np.empty(3)
+        for j in range(3):
+            a = (r[0, j] * (vel[i, 0] - wind[i, 0]) + r[1, j] * (vel[i, 1] - wind[i, 1])
+                 + r[2, j] * (vel[i, 2] - wind[i, 2]))  # fmt: skip
+            f = -(c[9 + j] + c[12 + j] * abs(a)) * a
+            if j < 2:
+                f -= c[15] * w_sum * a
+            else:
+                f -= thrust[0] + thrust[1] + thrust[2] + thrust[3]
+            spec[j] = f / mass
+        acc_z = r[2, 0] * spec[0] + r[2, 1] * spec[1] + r[2, 2] * spec[2] + GRAVITY
+        tx = ty = 0.0
+        for m in range(4):
+            tx += arm * thrust[m] * ROLL_ARM_T[m]
+            ty += arm * thrust[m] * PITCH_ARM_T[m]
+        p, q, rr = omega[i, 0], omega[i, 1], omega[i, 2]
+        # Euler's equations for a diagonal inertia: I w' = tau - w x I w
+        # The ground holds a grounded vehicle until the net force points up.
+        grounded = ground[i] and acc_z >= 0.0
+        if grounded:
+            wx = wy = wz = 0.0
+        else:
+            wx = p + (tx - (izz - iyy) * q * rr) / ixx * dt
+            wy = q + (ty - (ixx - izz) * rr * p) / iyy * dt
+            wz = rr + (tz - (iyy - ixx) * p * q) / izz * dt
+        vx, vy, vz = wx * dt, wy * dt, wz * dt
+        angle = math.sqrt(vx * vx + vy * vy + vz * vz)
+        half = 0.5 if angle < 1e-12 else math.sin(0.5 * angle) / angle  # sin(a/2)/a, finite at 0
+        nw, nx, ny, nz = quat_mul(qw, qx, qy, qz, math.cos(0.5 * angle), vx * half, vy * half, vz * half)
+        norm = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        nw, nx, ny, nz = nw / norm, nx / norm, ny / norm, nz / norm
+        for j in range(3):
+            if grounded:
+                vel2[i, j] = 0.0
+            else:
+                vel2[i, j] = vel[i, j] + ((r[j, 0] * spec[0] + r[j, 1] * spec[1] + r[j, 2] * spec[2])
+                                          + (GRAVITY if j == 2 else 0.0)) * dt  # fmt: skip
+            pos2[i, j] = pos[i, j] + vel2[i, j] * dt
+            accel2[i, j] = spec[j]
+        omega2[i, 0], omega2[i, 1], omega2[i, 2] = wx, wy, wz
+        # Touchdown (or still resting): no sinking, no bounce, no sliding, no tipping.
+        on = pos2[i, 2] >= 0.0
+        ground2[i] = on
+        if on:
+            pos2[i, 2] = 0.0
+            for j in range(3):
+                vel2[i, j] = 0.0
+                omega2[i, j] = 0.0
+            yaw = quat_yaw(nw, nx, ny, nz)
+            nw, nx, ny, nz = math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)
+            # the ground's reaction makes the IMU read exactly -g on body z
+            accel2[i, 0], accel2[i, 1], accel2[i, 2] = 0.0, 0.0, -GRAVITY
+        quat2[i, 0], quat2[i, 1], quat2[i, 2], quat2[i, 3] = nw, nx, ny, nz

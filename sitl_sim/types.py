@@ -2,8 +2,9 @@
 
 Frames follow ArduPilot: earth NED (x north, y east, z down) relative to the vehicle's own
 start point, body FRD (x forward, y right, z down), yaw clockwise from north in radians.
-The physics steps a whole fleet at once on arrays with a leading vehicle axis (N, ...):
-one numpy call for fifty vehicles costs about what it costs for one.
+The physics steps a whole fleet at once on arrays with a leading vehicle axis (N, ...), in
+compiled kernels (numba) that loop over the vehicles: a step costs microseconds per vehicle,
+where numpy's per-call overhead on such small arrays cost a millisecond per step.
 """
 
 from __future__ import annotations

@@ -24,6 +24,12 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    from sitl_sim.fleet_sim import compile_kernels
+
+    compile_kernels()  # before any SITL process starts: a cold cache is compiled once, not in every process
+
+
 def pytest_collection_finish(session: pytest.Session) -> None:
     start_prebuilds(ROOT, CONFIGS, {item.nodeid for item in session.items})
 

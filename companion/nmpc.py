@@ -320,7 +320,7 @@ class AgentController:
                 raw.iterations,
                 self._timer() - t0,
                 max_violation=viol,
-                margin_used_m=float(x[n_u]) if self.shape.n_slack else 0.0,
+                margin_used_m=float(x[n_u:].max()) if self.shape.n_slack else 0.0,
                 converged=raw.iterations < MAX_SQP_ITER,
             )
         fb_plan, kind = self._fallback(prev, ua)

@@ -22,7 +22,7 @@ FAR_AWAY = 1.0e4  # where an empty collision slot is parked
 class CollisionForm(StrEnum):
     ONE_STEP = "one_step"  # the paper's (17): next position against l's extrapolated one
     HORIZON = "horizon"  # every stage against l's broadcast predicted path, hard
-    SOFT = "soft"  # every stage, with one penalised slack: the worst intrusion
+    SOFT = "soft"  # every stage, with one penalised slack per other vehicle: its worst intrusion
 
 
 @dataclass(frozen=True)
@@ -58,9 +58,12 @@ class ProblemShape:
 
     @property
     def n_slack(self) -> int:
-        # One slack for all collision rows: it prices the worst intrusion, and the QP stays
-        # as small as the hard form's however many vehicles there are.
-        return 1 if self.collision is CollisionForm.SOFT and self.n_others else 0
+        # One slack per other vehicle, over its horizon: each neighbour's worst intrusion is
+        # priced. (One slack for all rows priced only the fleet's worst: once some intrusion
+        # was unavoidable, every other neighbour could be approached as close for free, and a
+        # 30 % loss flight brought two vehicles 0.64 m apart that way.) Slacks are simple
+        # bounds, so the dual active-set QP grows by n_others variables and no rows.
+        return self.n_others if self.collision is CollisionForm.SOFT else 0
 
     @property
     def n_x(self) -> int:
@@ -236,7 +239,7 @@ def build_nlp(shape: ProblemShape):
         else:
             for h in range(p):
                 dist = _dist_xy(own_path[h], path[h]) - radius[l_]
-                g.append(dist + S[0] if shape.n_slack else dist)
+                g.append(dist + S[l_] if shape.n_slack else dist)
     g = ca.vertcat(*g) if g else ca.SX(0, 1)
 
     lam_f = ca.SX.sym("lam_f")

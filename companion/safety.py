@@ -152,9 +152,10 @@ def plan_conflict(
     comes within `distance` of own_path in the first `stages` steps: (vehicle, step 1.., separation),
     or None.
 
-    The soft form's one slack prices only the worst intrusion, so a plan may still end up this
-    close (a dodge from a neighbour's stale, rolled-forward position into its real one, seen at
-    30 % loss: two vehicles 0.05 m apart); it is one the vehicle must not fly."""
+    The soft form gives up safety margin at a price, and it plans against the radii grown for
+    stale data, not against the neighbours' fresh plans, so a plan may still end up this close
+    (a dodge from a neighbour's stale, rolled-forward position into its real one, seen at 30 %
+    loss: two vehicles 0.05 m apart); it is one the vehicle must not fly."""
     worst: tuple[int, int, float] | None = None
     n = min(stages, len(own_path))
     for v, path in others.items():

@@ -216,9 +216,12 @@ def build_nlp(shape: ProblemShape):
     # `brake` = 1/(2a). A 3-step horizon against 15 steps of braking from the yaw rate bound
     # cannot see that otherwise: followers overshoot, and along a chain the overshoot grew
     # into +-1.7 rad heading swings in SITL flight (each link's offsets turn with it).
+    # The stopping error is taken from the wrapped error and squashed into (-pi, pi) (pi tanh(x/pi):
+    # x itself below 1 rad within 3 %): sin(x/2) of a raw sum past pi priced the far way round,
+    # and in a 30 % loss flight it turned a follower already 2 rad off its leader the wrong way, to pi.
     rate = leader_path_inputs[:, p - 1][3] - U[:, p - 1][3]
-    e_stop = e[3] + brake * rate * ca.sqrt(rate * rate + BRAKE_EPS**2)
-    residuals.append(ca.sqrt(rho[3]) * ca.sin(e_stop / 2))
+    e_stop = ca.atan2(ca.sin(e[3]), ca.cos(e[3])) + brake * rate * ca.sqrt(rate * rate + BRAKE_EPS**2)
+    residuals.append(ca.sqrt(rho[3]) * ca.sin(np.pi * ca.tanh(e_stop / np.pi) / 2))
     if shape.n_slack:
         residuals.append(np.sqrt(SOFT_WEIGHT_QUAD) * S)
     r = ca.vertcat(*residuals)

@@ -148,21 +148,26 @@ def _offset_between(q_leader: np.ndarray, q_follower: np.ndarray) -> tuple[float
 def plan_conflict(
     own_path: np.ndarray, others: dict[int, np.ndarray], distance: float, stages: int
 ) -> tuple[int, int, float] | None:
-    """The closest neighbour whose predicted path (one row per step, x and y first, fleet frame)
-    comes within `distance` of own_path in the first `stages` steps: (vehicle, step 1.., separation),
-    or None.
+    """The closest neighbour whose predicted path comes within `distance` of own_path in the
+    first `stages` steps: (vehicle, step 1.., separation), or None. A path has one row per
+    instant from now (row 0: now), x and y first, fleet frame; within a step both move
+    straight at constant speed, and the closest approach along it counts: at 2.4 m/s and
+    Ts = 1 s two stage instants 2.4 m apart can straddle a neighbour (a loopback flight at 4x
+    passed 0.51 m from one that way, every instant of its plan more than 1 m clear).
 
     The soft form gives up safety margin at a price, and it plans against the radii grown for
     stale data, not against the neighbours' fresh plans, so a plan may still end up this close
     (a dodge from a neighbour's stale, rolled-forward position into its real one, seen at 30 %
     loss: two vehicles 0.05 m apart); it is one the vehicle must not fly."""
     worst: tuple[int, int, float] | None = None
-    n = min(stages, len(own_path))
     for v, path in others.items():
-        m = min(n, len(path))
-        if m == 0:
+        m = min(stages, len(own_path) - 1, len(path) - 1)
+        if m < 1:
             continue
-        sep = np.hypot(*(own_path[:m, :2] - path[:m, :2]).T)
+        rel = own_path[: m + 1, :2] - path[: m + 1, :2]  # relative position at each instant
+        r0, dr = rel[:-1], np.diff(rel, axis=0)
+        t = np.clip(-np.einsum("ij,ij->i", r0, dr) / np.maximum(np.einsum("ij,ij->i", dr, dr), 1e-12), 0.0, 1.0)
+        sep = np.hypot(*(r0 + dr * t[:, None]).T)
         h = int(np.argmin(sep))
         if sep[h] < distance and (worst is None or sep[h] < worst[2]):
             worst = (v, h + 1, float(sep[h]))

@@ -88,12 +88,27 @@ def test_body_input_is_the_inverse_of_the_model():
 
 
 def test_plan_conflict_names_the_closest_neighbour_within_the_first_stages() -> None:
-    own = np.array([[0.0, 0.0, 3.0, 0.0], [1.0, 0.0, 3.0, 0.0], [2.0, 0.0, 3.0, 0.0]])
-    crossing = np.array([[1.0, 2.0, 3.0, 0.0], [1.0, 0.6, 3.0, 0.0], [1.0, -1.0, 3.0, 0.0]])  # 0.6 m at step 2
+    # rows: now, then after steps 1, 2, 3
+    own = np.array([[0.0, 0.0, 3.0, 0.0], [1.0, 0.0, 3.0, 0.0], [2.0, 0.0, 3.0, 0.0], [3.0, 0.0, 3.0, 0.0]])
+    crossing = np.array([[1.0, 3.0, 3.0, 0.0], [1.0, 2.0, 3.0, 0.0], [2.0, 0.6, 3.0, 0.0], [1.0, -1.0, 3.0, 0.0]])
     far = own + np.array([0.0, 3.0, 0.0, 0.0])
-    late = np.array([[5.0, 5.0, 3.0, 0.0], [5.0, 5.0, 3.0, 0.0], [2.0, 0.1, 3.0, 0.0]])  # close only at step 3
+    late = np.array([[5.0, 5.0, 3.0, 0.0], [5.0, 5.0, 3.0, 0.0], [5.0, 5.0, 3.0, 0.0], [3.0, 0.1, 3.0, 0.0]])
     assert plan_conflict(own, {2: far}, 0.9, 2) is None
     v, h, sep = plan_conflict(own, {2: far, 3: crossing, 4: late}, 0.9, 2)
     assert (v, h) == (3, 2) and sep == pytest.approx(0.6)
     assert plan_conflict(own, {4: late}, 0.9, 3)[:2] == (4, 3)
+    assert plan_conflict(own, {4: late}, 0.9, 2) is None
     assert plan_conflict(own, {}, 0.9, 2) is None
+
+
+def test_plan_conflict_sees_a_pass_between_two_step_instants() -> None:
+    """2.4 m in one step past a hovering neighbour 0.3 m off the line: both instants are 1.24 m
+    clear, the pass itself 0.3 m."""
+    own = np.array([[0.0, 0.0, 3.0, 0.0], [2.4, 0.0, 3.0, 0.0], [4.8, 0.0, 3.0, 0.0]])
+    hovering = np.tile([1.2, 0.3, 3.0, 0.0], (3, 1))
+    assert np.hypot(*(own[:2, :2] - hovering[:2, :2]).T).min() > 1.2
+    v, h, sep = plan_conflict(own, {7: hovering}, 0.9, 2)
+    assert (v, h) == (7, 1) and sep == pytest.approx(0.3)
+    # the same pass, the neighbour moving along with the vehicle: never closer than 1.2 m
+    along = hovering + np.array([[0.0, 0, 0, 0], [2.4, 0, 0, 0], [4.8, 0, 0, 0]])
+    assert plan_conflict(own, {7: along}, 0.9, 2) is None

@@ -169,9 +169,10 @@ def flight30(tmp_path_factory):
 
 
 @pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss not every flight keeps the safe distance: since the conflict "
-    "hold 5 of 6 flights here kept >= 0.79 m (truth) and one came to 0.64 m (V3-V5); before it one of "
-    "three came to 0.05 m",
+    reason="issue 5, open: at 30 % loss not every flight keeps the safe distance: a neighbour silent for "
+    "more than failsafe.neighbour_drop_s (3 s: 4 losses in a row, ~20 times a flight at 30 %) leaves the "
+    "collision set, and one flight came to 0.744 m that way (V3 flew at V1 on data 3.95 s old); with one "
+    "slack per neighbour 6 of 6 flights kept >= 0.92 m",
     strict=False,
 )
 def test_paper_scenario_across_namespaces_at_30_percent_loss_keeps_apart(flight30) -> None:
@@ -181,8 +182,9 @@ def test_paper_scenario_across_namespaces_at_30_percent_loss_keeps_apart(flight3
 
 
 @pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss 4 of 5 flights here flew their last 20 steps at 0.19-0.70 m "
-    "mean error (from 1.1-2.4 m over the first 20); one ended at 1.65 m with V4 swinging 2-7 m sideways",
+    reason="issue 5, open: at 30 % loss the chain's headings drift by up to 2 rad (with the offsets in the "
+    "follower's frame a large position error trades heading away) and its offsets turn with them: 3 of 6 "
+    "flights ended at 0.08-0.67 m, three at 1.4-5.5 m",
     strict=False,
 )
 def test_paper_scenario_across_namespaces_at_30_percent_loss_converges(flight30) -> None:

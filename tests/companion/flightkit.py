@@ -24,6 +24,7 @@ import copy
 import fcntl
 import json
 import math
+import multiprocessing
 import os
 import random
 import re
@@ -466,27 +467,43 @@ class Pilot:
 
 
 class UdpRelay:
-    """A MAVLink UDP relay between the SITL's `--out` port and a companion's udpin port.
+    """A MAVLink UDP relay between the SITL's `--out` port and a companion's udpin port, in a
+    process of its own (a relay thread in the test process stalled behind the pilots' MAVLink
+    parsing and cut a healthy link for a fraction of a second).
 
     The SITL's out socket is connected to `listen_port`, so replies go back from that same
     socket. `pause()` drops everything both ways (a cut link); `drop_msg_ids` drops only
     vehicle->companion MAVLink 2 frames of those message ids (one frame per datagram, as
     the SITL sends them)."""
 
+    MAX_DROP_IDS = 16
+
     def __init__(self, listen_port: int, forward_port: int) -> None:
+        ctx = multiprocessing.get_context("fork")
         self.listen_port = listen_port
         self.forward_port = forward_port
-        self._a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._a.bind(("127.0.0.1", listen_port))
-        self._b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._b.bind(("127.0.0.1", 0))
-        self._vehicle: tuple | None = None
-        self._paused = threading.Event()
-        self._stop = threading.Event()
-        self.drop_msg_ids: frozenset[int] = frozenset()
-        self.counters = {"up": 0, "down": 0, "dropped": 0}
-        self._thread = threading.Thread(target=self._run, name=f"relay-{listen_port}", daemon=True)
-        self._thread.start()
+        self._paused = ctx.Event()
+        self._stop = ctx.Event()
+        self._drop = ctx.Array("i", self.MAX_DROP_IDS + 1)  # [count, ids...]
+        self._counters = ctx.Array("q", 3)  # up, down, dropped
+        self._proc = ctx.Process(target=self._run, name=f"relay-{listen_port}", daemon=True)
+        self._proc.start()
+
+    @property
+    def counters(self) -> dict[str, int]:
+        up, down, dropped = self._counters[:]
+        return {"up": up, "down": down, "dropped": dropped}
+
+    @property
+    def drop_msg_ids(self) -> frozenset[int]:
+        return frozenset(self._drop[1 : 1 + self._drop[0]])
+
+    @drop_msg_ids.setter
+    def drop_msg_ids(self, ids: frozenset[int]) -> None:
+        ids = sorted(ids)[: self.MAX_DROP_IDS]
+        with self._drop.get_lock():
+            self._drop[1 : 1 + len(ids)] = ids
+            self._drop[0] = len(ids)
 
     def pause(self) -> None:
         self._paused.set()
@@ -495,40 +512,46 @@ class UdpRelay:
         self._paused.clear()
 
     def _run(self) -> None:
-        target = ("127.0.0.1", self.forward_port)
+        a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        a.bind(("127.0.0.1", self.listen_port))
+        b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        b.bind(("127.0.0.1", 0))
+        target, vehicle, counts = ("127.0.0.1", self.forward_port), None, self._counters
         while not self._stop.is_set():
-            ready, _, _ = select.select([self._a, self._b], [], [], 0.1)
+            ready, _, _ = select.select([a, b], [], [], 0.1)
             for sock in ready:
                 try:
                     data, addr = sock.recvfrom(65536)
                 except OSError:
                     continue
-                if sock is self._a:
-                    self._vehicle = addr
+                if sock is a:
+                    vehicle = addr
                     if self._paused.is_set() or self._filtered(data):
-                        self.counters["dropped"] += 1
+                        counts[2] += 1
                         continue
                     with contextlib.suppress(OSError):
-                        self._b.sendto(data, target)
-                    self.counters["up"] += 1
+                        b.sendto(data, target)
+                    counts[0] += 1
                 else:
-                    if self._paused.is_set() or self._vehicle is None:
-                        self.counters["dropped"] += 1
+                    if self._paused.is_set() or vehicle is None:
+                        counts[2] += 1
                         continue
                     with contextlib.suppress(OSError):
-                        self._a.sendto(data, self._vehicle)
-                    self.counters["down"] += 1
+                        a.sendto(data, vehicle)
+                    counts[1] += 1
 
     def _filtered(self, data: bytes) -> bool:
-        if not self.drop_msg_ids or len(data) < 10 or data[0] != 0xFD:
+        n = self._drop[0]
+        if not n or len(data) < 10 or data[0] != 0xFD:
             return False
-        return int.from_bytes(data[7:10], "little") in self.drop_msg_ids
+        return int.from_bytes(data[7:10], "little") in self._drop[1 : 1 + n]
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(2.0)
-        self._a.close()
-        self._b.close()
+        self._proc.join(2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(2.0)
 
 
 # ----------------------------------------------------------------------------- peer multicast

@@ -124,6 +124,16 @@ class MavClient:
     def _idle(self, seconds: float = 0.01) -> None:
         self.conn.select(seconds)
 
+    def time_at(self, msg: Message) -> float | None:
+        """Simulated time when `msg` arrived: the newest time_boot_ms in the log up to it, in
+        stream order (sim_time is the newest of a whole batch read at once, later than msg)."""
+        idx = next(i for i in range(len(self.log) - 1, -1, -1) if self.log[i] is msg)
+        for m in reversed(self.log[: idx + 1]):
+            boot_ms = getattr(m, "time_boot_ms", None)
+            if boot_ms is not None:
+                return boot_ms / 1000.0
+        return None
+
     def mark(self) -> int:
         """A position in `log`: `since(mark)` returns what arrived after it."""
         self.pump()

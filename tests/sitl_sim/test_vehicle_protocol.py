@@ -234,10 +234,11 @@ def test_set_mode_message_has_no_ack_and_mode_change_heartbeat_is_immediate(
     mark = client.mark()
     ack = client.command_long(M.MAV_CMD_DO_SET_MODE, 1, LOITER)
     assert ack.result == ACCEPTED
-    t_ack = client.sim_time
+    t_ack = client.time_at(ack)
     assert t_ack is not None
     hb = client.wait_message("HEARTBEAT", lambda m: m.custom_mode == LOITER, after=mark, sim_timeout=2.0)
-    assert client.sim_time is not None and client.sim_time - t_ack <= 0.1, "no HEARTBEAT right after the mode change"
+    t_hb = client.time_at(hb)  # both in stream order: a batch read at once carries later times
+    assert t_hb is not None and t_hb - t_ack <= 0.1, f"no HEARTBEAT right after the mode change ({t_hb} vs {t_ack})"
     assert hb.base_mode == 81
 
     mark = client.mark()

@@ -559,7 +559,8 @@ class MavlinkLink:
 
         time_s is the GLOBAL_POSITION_INT's own timestamp on link.clock's time base (NaN while
         the clock has had no SYSTEM_TIME)."""
-        if self._state_dirty or (self._state is not None and math.isnan(self._state.time_s) and self._time_known()):
+        untimed = self._state is not None and math.isnan(self._state.time_s)
+        if self._state_dirty or (untimed and self._late_time() is not None):
             self._state = self._build_state()
             self._state_dirty = False
         return self._state
@@ -921,7 +922,10 @@ class MavlinkLink:
         self._vel_enu = np.array([msg.vy, msg.vx, -msg.vz], dtype=float) / 100.0
         self._relative_alt_m = msg.relative_alt / 1000.0
         self._gpi_last = (msg.time_boot_ms, alt)
-        self._pos_time_s = self._position_time(msg.time_boot_ms, received_now=True)
+        t = self.clock.from_boot_ms(msg.time_boot_ms)
+        if t is None:
+            t = self.clock.now() if self.clock.valid else math.nan
+        self._pos_time_s = t
         self._state_dirty = True
         self.position_seq += 1
         self.position_received = now
@@ -1009,22 +1013,17 @@ class MavlinkLink:
             return
         fut.set_result(int(msg.result))
 
-    def _position_time(self, time_boot_ms: int, received_now: bool) -> float:
-        t = self.clock.from_boot_ms(time_boot_ms)
-        if t is None and received_now and self.clock.valid:
-            t = self.clock.now()
-        return math.nan if t is None else t
-
-    def _time_known(self) -> bool:
-        return self._gpi_last is not None and self.clock.from_boot_ms(self._gpi_last[0]) is not None
+    def _late_time(self) -> float | None:
+        """The last position's time on the clock's time base, once the clock can map it."""
+        return None if self._gpi_last is None else self.clock.from_boot_ms(self._gpi_last[0])
 
     def _build_state(self) -> VehicleState | None:
         if self._pos_enu is None or self._psi is None or self._autopilot is None:
             return None
-        if math.isnan(self._pos_time_s) and self._gpi_last is not None:
+        if math.isnan(self._pos_time_s) and (t := self._late_time()) is not None:
             # A position heard before the clock had a sample gets its time once the clock can map it:
             # a state without a time would reach the peers as a packet that cannot be encoded.
-            self._pos_time_s = self._position_time(self._gpi_last[0], received_now=False)
+            self._pos_time_s = t
         if self._landed_state is not None:
             airborne = self._landed_state in LANDED_AIRBORNE
         else:

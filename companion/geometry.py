@@ -48,6 +48,12 @@ def rollout(q: np.ndarray, inputs: np.ndarray) -> np.ndarray:
     return out
 
 
+def path_from(q: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """q_k and the configurations reached from it under inputs: (n + 1) x 4, row 0 now."""
+    q = np.asarray(q, dtype=float)
+    return np.vstack([q, rollout(q, inputs)])
+
+
 def formation_vector(q_leader: np.ndarray, q_follower: np.ndarray) -> np.ndarray:
     """(12): d^{ji} = T(psi^i)(q^j - q^i), where the leader is, seen from the follower."""
     return T(q_follower[3]) @ (np.asarray(q_leader) - np.asarray(q_follower))

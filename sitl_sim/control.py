@@ -208,6 +208,7 @@ def _update_rows(started, gains, vehicle, limits, dt, t_pos, t_vel, t_quat, t_om
     kp_rate = (rate_rp_p, rate_rp_p, rate_y_p)
     ki_rate = (rate_rp_i, rate_rp_i, rate_y_i)
     inertia = (ixx, iyy, izz)
+    rate_err, torque, rp = np.empty(3), np.empty(3), np.empty(4)  # scratch, every element written per vehicle
     for i in range(t_pos.shape[0]):
         max_speed_xy, max_speed_up, max_speed_down = limits[i, 0], limits[i, 1], limits[i, 2]
         max_accel_xy, max_accel_z, max_tilt, max_yaw_rate = limits[i, 3], limits[i, 4], limits[i, 5], limits[i, 6]
@@ -337,8 +338,6 @@ def _update_rows(started, gains, vehicle, limits, dt, t_pos, t_vel, t_quat, t_om
         vec_norm = math.sqrt(ex_ * ex_ + ey_ * ey_ + ez * ez)
         to_angle = 2.0 * math.atan2(vec_norm, ew) / max(vec_norm, 1e-12)
         att_err = (ex_ * to_angle, ey_ * to_angle, ez * to_angle)  # body rotation vector
-        rate_err = np.empty(3)
-        torque = np.empty(3)
         for j in range(3):
             cmd = att_err[j] * kp_angle[j] + down_b[j] * yaw_rate_s[i]  # heading rate, earth down axis in body
             cmd = _clip(cmd, -rate_rp_max, rate_rp_max) if j < 2 else _clip(cmd, -max_yaw_rate, max_yaw_rate)
@@ -349,7 +348,6 @@ def _update_rows(started, gains, vehicle, limits, dt, t_pos, t_vel, t_quat, t_om
 
         # --- 5. mixer -------------------------------------------------------------------------------
         roll_cmd, pitch_cmd = torque[0] * cmd_per_roll, torque[1] * cmd_per_pitch
-        rp = np.empty(4)
         for m in range(4):
             rp[m] = roll_cmd * ROLL_ARM_T[m] + pitch_cmd * PITCH_ARM_T[m]
         rp_scale = min(1.0, (1.0 - u_min) / max(rp.max() - rp.min(), 1e-12))

@@ -225,9 +225,9 @@ def step(
 def _step_rows(rotor, cmd, wind, dt, c, pos, vel, quat, omega, ground, pos2, vel2, quat2, omega2, ground2, accel2):
     w_max, tau, k_thrust, k_torque, arm, mass, ixx, iyy, izz = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]
     lag = 1.0 - math.exp(-dt / tau)  # exact discretisation of the first-order lag: stable for any dt
+    thrust, r, spec = np.empty(4), np.empty((3, 3)), np.empty(3)  # scratch, every element written per vehicle
     for i in range(pos.shape[0]):
         w_sum = 0.0
-        thrust = np.empty(4)
         tz = 0.0
         for m in range(4):
             u = min(max(cmd[i, m], 0.0), 1.0)
@@ -237,7 +237,7 @@ def _step_rows(rotor, cmd, wind, dt, c, pos, vel, quat, omega, ground, pos2, vel
             thrust[m] = k_thrust * w * w
             tz += k_torque * w * w * SPIN_T[m]
         qw, qx, qy, qz = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
-        r = np.empty((3, 3))  # body -> NED
+        # r: body -> NED
         r[0, 0] = 1 - 2 * (qy * qy + qz * qz)
         r[0, 1] = 2 * (qx * qy - qw * qz)
         r[0, 2] = 2 * (qx * qz + qw * qy)
@@ -249,7 +249,6 @@ def _step_rows(rotor, cmd, wind, dt, c, pos, vel, quat, omega, ground, pos2, vel
         r[2, 2] = 1 - 2 * (qx * qx + qy * qy)
         # forces in body FRD without gravity (what the IMU feels): drag on the airspeed, thrust up,
         # and induced (rotor) drag: each disc sheds momentum in proportion to its speed and the in-plane airspeed
-        spec = np.empty(3)
         for j in range(3):
             a = (r[0, j] * (vel[i, 0] - wind[i, 0]) + r[1, j] * (vel[i, 1] - wind[i, 1])
                  + r[2, j] * (vel[i, 2] - wind[i, 2]))  # fmt: skip

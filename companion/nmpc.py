@@ -18,6 +18,7 @@ from .nmpc_problem import FAR_AWAY, CollisionForm, ParamLayout, ProblemShape
 from .solver_backend import MAX_SQP_ITER, CompiledSolver, load_solver
 
 FEAS_TOL = 1e-6
+REPAIR_TOL = 0.05  # the most a capped solve's iterate may miss a row by and still be repaired
 BOUND_TOL = 1e-9
 
 
@@ -59,6 +60,7 @@ class ControllerConfig:
     safe_distance: float = 0.75
     collision: CollisionForm = CollisionForm.SOFT
     heading_brake: bool = True  # nmpc_problem.build_nlp: price the heading a vehicle stops at
+    max_iterations: int = MAX_SQP_ITER  # SQP iterations per solve; fewer than converging takes: real-time iteration
 
     def base_radius(self) -> float:
         """d plus what another vehicle's speed can change within one step (NDMPC.md)."""
@@ -161,6 +163,7 @@ class AgentController:
         self.config = config
         self.shape = shape = config.problem_shape(n_others)
         self.solver = sol = solver or load_solver(shape, cache_dir)
+        sol.max_iterations = config.max_iterations
         p, m, n_u = shape.horizon, shape.n_others, shape.n_u
         lay = ParamLayout(shape).slices()
         buf = sol.p
@@ -293,9 +296,11 @@ class AgentController:
             sol.lam_g0[:] = 0.0
 
         raw = sol.solve()
-        x = raw.x
-        g = raw.g
-        viol = max(float(np.max(np.maximum(lb - x, x - ub))), float(np.max(np.maximum(sol.lbg - g, g - sol.ubg))))
+        x, g = raw.x, raw.g
+        viol = self._violation(x, g)
+        if FEAS_TOL < viol <= REPAIR_TOL and raw.status == 0 and raw.iterations >= sol.max_iterations:
+            x, g = self._repair(x, ua)
+            viol = self._violation(x, g)
         elapsed = self._timer() - t0
         reason = ""
         if force_failure:
@@ -321,11 +326,39 @@ class AgentController:
                 self._timer() - t0,
                 max_violation=viol,
                 margin_used_m=float(x[n_u:].max()) if self.shape.n_slack else 0.0,
-                converged=raw.iterations < MAX_SQP_ITER,
+                converged=raw.iterations < sol.max_iterations,
             )
         fb_plan, kind = self._fallback(prev, ua)
         self._mem = _Memory(plan=fb_plan)
         return NmpcResult(fb_plan, False, raw.f, raw.iterations, self._timer() - t0, kind, reason, max_violation=viol)
+
+    def _violation(self, x: np.ndarray, g: np.ndarray) -> float:
+        sol = self.solver
+        box = float(np.max(np.maximum(sol.lbx - x, x - sol.ubx)))
+        return max(box, float(np.max(np.maximum(sol.lbg - g, g - sol.ubg))))
+
+    def _repair(self, x: np.ndarray, u_applied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The last iterate of a solve stopped at its iteration cap, made feasible when it misses
+        by a little (a line-search step of the linearised rows): each block's input projected
+        into its rate and magnitude bounds in turn, which is always possible from an input
+        inside its box, and each neighbour's slack raised to the plan's worst intrusion into
+        its radius (the soft form allows any, at its price). A hard row still violated stays so."""
+        shape, sol = self.shape, self.solver
+        n_u = shape.n_u
+        blocks = u_applied + np.cumsum(x[:n_u].reshape(-1, 4), axis=0)
+        prev = u_applied
+        for b in range(shape.n_blocks):
+            lo, hi = (sol.lbx[:4], sol.ubx[:4]) if b == 0 else (-self._du_max, self._du_max)
+            blocks[b] = np.clip(np.clip(blocks[b], prev + lo, prev + hi), self._neg_u, self._u_max)
+            prev = blocks[b]
+        out = np.zeros_like(x)
+        out[:n_u] = np.diff(blocks, axis=0, prepend=u_applied[None]).ravel()
+        g = sol.constraints(out)
+        if shape.n_slack:
+            rows = g[shape.n_mag :].reshape(shape.n_slack, -1)
+            out[n_u:] = np.maximum(-rows.min(axis=1), 0.0)
+            g = sol.constraints(out)
+        return out, g
 
     def _expand(self, x: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
         """Block increments -> the per-step plan u_{k..k+p-1|k}."""

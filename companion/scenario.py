@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from .formation import Formation, FormationError, Offset, Slot, check_same_tree
 from .nmpc import ControllerConfig, Limits, Weights
 from .nmpc_problem import CollisionForm
+from .solver_backend import MAX_SQP_ITER
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -58,6 +59,14 @@ class LimitsModel(_Strict):
 class CollisionModel(_Strict):
     form: CollisionForm = CollisionForm.SOFT
     safe_distance_m: PosFloat = 0.75
+
+
+class SolverModel(_Strict):
+    """max_iterations: the SQP iterations a solve may take (the compiled limit is 10). A fast
+    loop sharing a busy CPU caps them and flies the feasible iterate it has; the next step's
+    solve starts from it (warm), so the plan keeps improving across steps."""
+
+    max_iterations: Annotated[int, Field(ge=1, le=MAX_SQP_ITER)] = MAX_SQP_ITER
 
 
 class YawRateProfile(_Strict):
@@ -149,6 +158,7 @@ class ScenarioModel(_Strict):
     weights: WeightsModel = WeightsModel()
     limits: LimitsModel = LimitsModel()
     collision: CollisionModel = CollisionModel()
+    solver: SolverModel = SolverModel()
     reference: ReferenceModel = ReferenceModel()
     formation: FormationModel
     formation_changes: list[FormationChangeModel] = []
@@ -176,6 +186,7 @@ class Scenario:
             limits=Limits(model.limits.velocity.as_tuple(), model.limits.acceleration.as_tuple()),
             safe_distance=model.collision.safe_distance_m,
             collision=model.collision.form,
+            max_iterations=model.solver.max_iterations,
         )
         self._ref_cache = [model.reference.start.q()]
         radius = self.controller.spacing_radius()

@@ -25,7 +25,7 @@ import numpy as np
 
 from .nmpc_problem import ParamLayout, ProblemShape, build_nlp
 
-FORMULATION_VERSION = "20"  # bump when build_nlp changes what it generates
+FORMULATION_VERSION = "21"  # bump when build_nlp changes what it generates
 MAX_SQP_ITER = 10
 SQP_TOL = 1e-6
 FUNC = "ndmpc"
@@ -87,18 +87,31 @@ def _cache_key(shape: ProblemShape) -> str:
     return f"{shape.key}_{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
 
 
-# Exposes the SQP iteration count of the generated solver, per memory slot.
-_ITER_DECL = "long long ndmpc_iter_count[64];\n"
+# Two globals per memory slot patched into the generated SQP loop: the iteration count of the
+# last solve, and a run-time iteration cap (0: the compiled MAX_SQP_ITER). A real-time loop
+# caps the iterations so that a solve ends in time on a busy CPU and flies the feasible
+# iterate it has (the real-time iteration idea); CasADi has no such option for sqpmethod.
+_PATCH_DECL = "long long ndmpc_iter_count[64];\nlong long ndmpc_max_iter[64];\n"
 
 
-def _patch_iteration_counter(src: str) -> str:
-    src, n = re.subn(
+def _patch_solver_source(src: str) -> str:
+    src, n_count = re.subn(
         r"(\n\s*)iter_count\+\+;", r"\1iter_count++; if (mem < 64) ndmpc_iter_count[mem] = iter_count;", src
     )
-    if n != 1:
-        return src
-    src = re.sub(r"(casadi_int iter_count=0[^;]*;)", r"\1\n  if (mem < 64) ndmpc_iter_count[mem] = 0;", src, count=1)
-    return _ITER_DECL + src
+    src, n_cap = re.subn(
+        r"if \(iter_count >= (\d+)\) break;",
+        r"if (iter_count >= \1 || (mem < 64 && ndmpc_max_iter[mem] > 0 && iter_count >= ndmpc_max_iter[mem])) break;",
+        src,
+    )
+    src, n_init = re.subn(
+        r"(casadi_int iter_count=0[^;]*;)", r"\1\n  if (mem < 64) ndmpc_iter_count[mem] = 0;", src, count=1
+    )
+    if (n_count, n_cap, n_init) != (1, 1, 1):
+        raise SolverBuildError(
+            "the generated SQP loop is not the one solver_backend patches "
+            f"(counter {n_count}, cap {n_cap}, init {n_init} matches): check the pinned casadi version"
+        )
+    return _PATCH_DECL + src
 
 
 def build_library(shape: ProblemShape, cache_dir: Path | None = None) -> Path:
@@ -126,7 +139,7 @@ def build_library(shape: ProblemShape, cache_dir: Path | None = None) -> Path:
         gen.add(solver)
         gen.add(constraints)
         src_path.write_text(gen.dump())
-        src_path.write_text(_patch_iteration_counter(src_path.read_text()))
+        src_path.write_text(_patch_solver_source(src_path.read_text()))
         out = Path(tmp) / "solver.so"
         casadi_dir = Path(ca.__file__).parent
         cmd = [
@@ -195,10 +208,9 @@ class CompiledSolver:
         self._res = (dptr * max(n_res, len(outs)))(*[a.ctypes.data_as(dptr) for a in outs])
         self._iw = (ctypes.c_longlong * max(n_iw, 1))()
         self._w = (ctypes.c_double * max(n_w, 1))()
-        try:
-            self._iters = (ctypes.c_longlong * 64).in_dll(self._lib, "ndmpc_iter_count")
-        except ValueError:
-            self._iters = None
+        self._iters = (ctypes.c_longlong * 64).in_dll(self._lib, "ndmpc_iter_count")
+        self._max_iter = (ctypes.c_longlong * 64).in_dll(self._lib, "ndmpc_max_iter")
+        self.max_iterations = MAX_SQP_ITER
         self._keep = (ins, outs)
         self._g_fn = self._lib[f"{FUNC}_g"]
         self._g_x = np.zeros(n_x)
@@ -208,6 +220,18 @@ class CompiledSolver:
         self._g_res = (dptr * max(g_res, 1))(self._g_out.ctypes.data_as(dptr))
         self._g_iw = (ctypes.c_longlong * max(g_iw, 1))()
         self._g_w = (ctypes.c_double * max(g_w, 1))()
+
+    @property
+    def max_iterations(self) -> int:
+        """The SQP iteration cap of this slot's solves (1..MAX_SQP_ITER)."""
+        cap = int(self._max_iter[self._mem])
+        return cap if cap > 0 else MAX_SQP_ITER
+
+    @max_iterations.setter
+    def max_iterations(self, n: int) -> None:
+        if not 1 <= n <= MAX_SQP_ITER:
+            raise ValueError(f"max_iterations {n}: must be 1..{MAX_SQP_ITER} (the compiled limit)")
+        self._max_iter[self._mem] = n
 
     def _work_sizes(self, name: str) -> tuple[int, int, int, int]:
         sz = [ctypes.c_longlong() for _ in range(4)]
@@ -234,7 +258,7 @@ class CompiledSolver:
     def solve(self) -> RawSolution:
         """Solve with whatever the input buffers hold now."""
         status = self._fn(self._arg, self._res, self._iw, self._w, self._mem)
-        iters = int(self._iters[self._mem]) if self._iters is not None else -1
+        iters = int(self._iters[self._mem])
         return RawSolution(self._x.copy(), float(self._f[0]), self._g, self._lam_x.copy(), self._lam_g, iters, status)
 
 

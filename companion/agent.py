@@ -224,7 +224,8 @@ class FormationAgent:
             neighbours.append(Neighbour(bc, radius))
             ages[v] = pv.age_s
             if pv.age_s <= 2 * self.ts:  # older data is a guess: the grown radius covers it
-                paths[v] = path_from(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]]))
+                # plan[1:] from now on, its last input held; only the stages the check looks at
+                paths[v] = path_from(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]])[: fs.conflict_stages])
         deadline = fs.solver_deadline_fraction * self.ts
         result = self.controller.solve(own.q, self._mem.u_applied, leader_bc, neighbours, deadline_s=deadline)
         sp, cut = clamp(Setpoint.from_input(result.u0, self.ts), self.cfg.model.limits)
@@ -235,7 +236,7 @@ class FormationAgent:
         plan = result.inputs.copy()
         plan[0] = self._mem.u_applied  # what was actually applied, clamp included
         too_close = self.fleet.controller.safe_distance + fs.conflict_margin_m
-        conflict = plan_conflict(path_from(own.q, plan), paths, too_close, fs.conflict_stages)
+        conflict = plan_conflict(path_from(own.q, plan[: fs.conflict_stages]), paths, too_close, fs.conflict_stages)
         if conflict is not None:
             v, h, sep = conflict
             return self._hold(k, own, f"conflict: plan {sep:.2f} m from V{v} in {h} step(s)", Health.HOLDING)

@@ -41,10 +41,17 @@ def step(q: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 def rollout(q: np.ndarray, inputs: np.ndarray) -> np.ndarray:
     """Configurations q_{k+1..k+n} reached from q_k under inputs (n x 4)."""
-    out = np.empty((len(inputs), 4))
-    for h, u in enumerate(inputs):
-        q = step(q, u)
-        out[h] = q
+    u = np.asarray(inputs, dtype=float).reshape(-1, 4)
+    out = np.empty((len(u), 4))
+    if not len(u):
+        return out
+    # each step moves along the heading it starts with: psi_k, psi_k + u_0[3], ...
+    psi = np.cumsum(np.concatenate(([q[3]], u[:-1, 3])))
+    c, s = np.cos(psi), np.sin(psi)
+    out[:, 0] = q[0] + np.cumsum(c * u[:, 0] - s * u[:, 1])
+    out[:, 1] = q[1] + np.cumsum(s * u[:, 0] + c * u[:, 1])
+    out[:, 2] = q[2] + np.cumsum(u[:, 2])
+    out[:, 3] = q[3] + np.cumsum(u[:, 3])
     return out
 
 

@@ -9,6 +9,13 @@
 #   |wr| <= 0.5 rad/s, accelerations 1.0 m/s^2 and yaw acceleration 0.5 rad/s^2.
 # - With u = Ts * v the mu |u|^2 term weighs 100 times less than at Ts = 1 s, so the
 #   steady lag of paper_v5.yaml disappears here.
+# - sigma = 2e4, not the paper's 1: Delta u = Ts^2 * acceleration, so at Ts = 0.1 s the
+#   paper's sigma prices acceleration 10^4 times less than at 1 s and the law flies
+#   bang-bang at the rate bound. Against the autopilot's velocity response (~0.5 s from
+#   setpoint to velocity, ArduCopter's jerk-limited shaping) that settled into a 3 s limit
+#   cycle of +-0.3 m and +-0.65 m/s over MAVLink (final error 0.3-0.5 m). With 2e4 the
+#   closing is about 1.5 rad/s: offline the same result (1e-4 m, settled in 8 s), over
+#   MAVLink smooth setpoints and a final error of 0.03-0.04 m.
 # - The solver blocks moves past the 5th step (13 free inputs over the 30 steps) so that a
 #   solve stays within a few milliseconds; the predicted plan is still 30 steps long.
 # - At most 3 SQP iterations per solve (solver.max_iterations; real-time iteration): a solve
@@ -21,7 +28,7 @@ description: paper_v5 geometry with the 10 Hz controller (Ts = 0.1 s, p = 30)
 ts_s: 0.1
 steps: 1500
 horizon: 30
-weights: {rho: [10, 10, 10, 200], mu: 0.5, sigma: 1.0, lambda: 0.4}
+weights: {rho: [10, 10, 10, 200], mu: 0.5, sigma: 20000.0, lambda: 0.4}
 limits:
   velocity: {vx: 2.5, vy: 2.5, vz: 2.5, yaw_rate: 0.5}
   acceleration: {vx: 1.0, vy: 1.0, vz: 1.0, yaw_rate: 0.5}

@@ -61,3 +61,15 @@ def test_rollout_and_wrap():
     path = rollout(q, np.tile([1.0, 0, 0, np.pi / 2], (4, 1)))
     np.testing.assert_allclose(path[-1][:2], [0, 0], atol=1e-12)  # a square back to the start
     assert wrap_angle(3 * np.pi) == pytest.approx(-np.pi) or wrap_angle(3 * np.pi) == pytest.approx(np.pi)
+
+
+def test_rollout_is_the_model_step_by_step():
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        q, inputs = rng.normal(size=4), rng.normal(scale=0.5, size=(30, 4))
+        expected, qq = [], q
+        for u in inputs:
+            qq = step(qq, u)
+            expected.append(qq)
+        np.testing.assert_allclose(rollout(q, inputs), np.array(expected), atol=1e-12)
+    assert rollout(q, np.zeros((0, 4))).shape == (0, 4)

@@ -93,6 +93,8 @@ def trace_from_logs(sc: Scenario, logs: dict[int, dict[int, dict]], k0: int) -> 
                 break
             if rec.get("_missing"):
                 status[j, i] = "missing"
+                # no tick ran: the autopilot kept flying the last setpoint it was sent
+                u[j, i] = u[j - 1, i] if j else u_before[i]
             elif not rec.get("commanding"):
                 status[j, i] = "idle"
                 not_commanding[str(v)] += 1

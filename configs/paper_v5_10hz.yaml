@@ -15,13 +15,15 @@
 #   setpoint to velocity, ArduCopter's jerk-limited shaping) that settled into a 3 s limit
 #   cycle of +-0.3 m and +-0.65 m/s over MAVLink (final error 0.3-0.5 m). With 2e4 the
 #   closing is about 1.5 rad/s: offline the same result (1e-4 m, settled in 8 s), over
-#   MAVLink smooth setpoints and a final error of 0.03-0.04 m.
+#   MAVLink smooth setpoints and a final error of 0.02-0.04 m.
 # - The solver blocks moves past the 5th step (13 free inputs over the 30 steps) so that a
 #   solve stays within a few milliseconds; the predicted plan is still 30 steps long.
-# - At most 3 SQP iterations per solve (solver.max_iterations; real-time iteration): a solve
+# - At most 2 SQP iterations per solve (solver.max_iterations; real-time iteration): a solve
 #   that has not converged flies its feasible iterate and the next one starts from it. Offline
-#   the result is the same as with 10 (final error 1e-8 m); over MAVLink, five companions and
-#   the SITL sharing 2 cores, uncapped solves took 5-6 iterations of ~6 ms each and came late.
+#   the result is the same as with 10 (final error 1e-8 m). Over MAVLink at speedup 1, five
+#   companions and the SITL sharing 2 cores: uncapped, solves took 5-6 iterations of ~6 ms
+#   and 121-166 ticks per vehicle ran late; capped at 3, 8-16; at 2, none (solve median
+#   7.6 ms, p99 21 ms, companions 0.56 cores).
 # - Collision radius d + sqrt(2) * a_max * Ts^2 = 0.764 m.
 name: paper_v5_10hz
 description: paper_v5 geometry with the 10 Hz controller (Ts = 0.1 s, p = 30)
@@ -32,7 +34,7 @@ weights: {rho: [10, 10, 10, 200], mu: 0.5, sigma: 20000.0, lambda: 0.4}
 limits:
   velocity: {vx: 2.5, vy: 2.5, vz: 2.5, yaw_rate: 0.5}
   acceleration: {vx: 1.0, vy: 1.0, vz: 1.0, yaw_rate: 0.5}
-solver: {max_iterations: 3}
+solver: {max_iterations: 2}
 collision: {form: soft, safe_distance_m: 0.75}
 reference:
   start: {x: 0, y: 0, z: 3, heading_deg: 0}

@@ -42,6 +42,7 @@ from typing import Any, TypeVar
 
 import yaml
 from brokerports import port_free
+from simwait import wait_sim
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink.mavutil picks its dialect
 
@@ -403,21 +404,16 @@ class Pilot:
     def wait_for(
         self, predicate: Callable[[], T], sim_timeout: float, what: str, wall_timeout: float | None = None
     ) -> T:
-        self.pump()
-        sim0 = self.sim_time
-        wall_end = time.monotonic() + (wall_timeout if wall_timeout is not None else self.wall_cap(sim_timeout))
-        while True:
-            value = predicate()
-            if value:
-                return value
-            if sim0 is None:
-                sim0 = self.sim_time
-            over = sim0 is not None and self.sim_time is not None and self.sim_time - sim0 > sim_timeout
-            if over or time.monotonic() > wall_end:
-                raise PilotTimeout(f"vehicle {self.vid}: timed out waiting for {what} ({sim_timeout:g} s sim); "
-                                   f"last HEARTBEAT {self.latest.get('HEARTBEAT')}")  # fmt: skip
-            self.conn.select(0.01)
-            self.pump()
+        return wait_sim(
+            self,
+            predicate,
+            sim_timeout,
+            wall_timeout,
+            lambda: PilotTimeout(
+                f"vehicle {self.vid}: timed out waiting for {what} ({sim_timeout:g} s sim); "
+                f"last HEARTBEAT {self.latest.get('HEARTBEAT')}"
+            ),
+        )
 
     def run_for(self, sim_seconds: float) -> None:
         """Let sim_seconds of simulated time pass, pumping (samples are kept)."""

@@ -26,6 +26,7 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink.mavutil picks its dialect
 
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
+from simwait import wait_sim  # noqa: E402
 
 mavutil.set_dialect("ardupilotmega")  # the v20 module, whatever imported mavutil first
 
@@ -157,20 +158,13 @@ class MavClient:
 
         Fails after `sim_timeout` seconds of simulated time (read from time_boot_ms) or, whichever
         comes first, `wall_timeout` (default: `wall_cap(sim_timeout)`) seconds of wall time."""
-        self.pump()
-        sim0 = self.sim_time
-        wall_end = time.monotonic() + (wall_timeout if wall_timeout is not None else self.wall_cap(sim_timeout))
-        while True:
-            value = predicate()
-            if value:
-                return value
-            if sim0 is None:
-                sim0 = self.sim_time
-            sim_over = sim0 is not None and self.sim_time is not None and self.sim_time - sim0 > sim_timeout
-            if sim_over or time.monotonic() > wall_end:
-                raise MavTimeout(f"timed out waiting for {what} ({sim_timeout:g} s sim){self._context()}")
-            self._idle()
-            self.pump()
+        return wait_sim(
+            self,
+            predicate,
+            sim_timeout,
+            wall_timeout,
+            lambda: MavTimeout(f"timed out waiting for {what} ({sim_timeout:g} s sim){self._context()}"),
+        )
 
     def wait_message(
         self,

@@ -169,10 +169,9 @@ def flight30(tmp_path_factory):
 
 
 @pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss not every flight keeps the safe distance: a neighbour silent for "
-    "more than failsafe.neighbour_drop_s (3 s: 4 losses in a row, ~20 times a flight at 30 %) leaves the "
-    "collision set, and one flight came to 0.744 m that way (V3 flew at V1 on data 3.95 s old); with one "
-    "slack per neighbour 6 of 6 flights kept >= 0.92 m",
+    reason="issue 5, open: at 30 % loss a flight before the per-neighbour slack came to 0.744 m (V3 flew "
+    "at V1 on data 3.95 s old: a neighbour silent for more than failsafe.neighbour_drop_s leaves the "
+    "collision set); since, 11 of 11 flights kept >= 0.75 m (0.80-1.65 m), too few to call it settled",
     strict=False,
 )
 def test_paper_scenario_across_namespaces_at_30_percent_loss_keeps_apart(flight30) -> None:
@@ -182,9 +181,10 @@ def test_paper_scenario_across_namespaces_at_30_percent_loss_keeps_apart(flight3
 
 
 @pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss the chain's headings drift by up to 2 rad (with the offsets in the "
-    "follower's frame a large position error trades heading away) and its offsets turn with them: 3 of 6 "
-    "flights ended at 0.08-0.67 m, three at 1.4-5.5 m",
+    reason="issue 5, open: at 30 % loss 4 of 5 flights on 2026-12-16 converged; in the fifth, "
+    "vehicles far off their slots crossed a follower on its own, whose radii for them (grown for data "
+    "2-3 s old and for the closing speed) pushed it 11 m off, and the chain's headings drifted by 1.2-1.5 "
+    "rad (the follower-frame offsets let a large position error trade heading)",
     strict=False,
 )
 def test_paper_scenario_across_namespaces_at_30_percent_loss_converges(flight30) -> None:

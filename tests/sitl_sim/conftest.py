@@ -69,6 +69,9 @@ def client_env(**extra: str) -> dict[str, str]:
     """The environment of every client process: MAVLink 2, unbuffered Python output."""
     env = dict(os.environ)
     env.update(MAVLINK20="1", PYTHONUNBUFFERED="1")
+    # a driver script that imports this conftest (test_mavsdk.py) needs the tests' shared helpers
+    shared = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (shared, env.get("PYTHONPATH")) if p)
     env.update(extra)
     return env
 

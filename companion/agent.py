@@ -208,7 +208,7 @@ class FormationAgent:
         else:
             leader_bc = align(peers[choice.leader].packet, k, self.p)
         self.controller.set_d_bar(choice.d_bar)
-        neighbours, ages, paths = [], {}, {}
+        neighbours, ages, paths, stopped = [], {}, {}, {}
         for v in self.others:
             pv = peers.get(v)
             if pv is None or pv.age_s > fs.neighbour_drop_s:
@@ -226,6 +226,8 @@ class FormationAgent:
             if pv.age_s <= 2 * self.ts:  # older data is a guess: the grown radius covers it
                 # plan[1:] from now on, its last input held; only the stages the check looks at
                 paths[v] = path_from(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]])[: fs.conflict_stages])
+                if fs.conflict_if_stopped:
+                    stopped[v] = np.repeat(q_now[None], fs.conflict_stages + 1, axis=0)
         deadline = fs.solver_deadline_fraction * self.ts
         result = self.controller.solve(own.q, self._mem.u_applied, leader_bc, neighbours, deadline_s=deadline)
         sp, cut = clamp(Setpoint.from_input(result.u0, self.ts), self.cfg.model.limits)
@@ -236,10 +238,18 @@ class FormationAgent:
         plan = result.inputs.copy()
         plan[0] = self._mem.u_applied  # what was actually applied, clamp included
         too_close = self.fleet.controller.safe_distance + fs.conflict_margin_m
-        conflict = plan_conflict(path_from(own.q, plan[: fs.conflict_stages]), paths, too_close, fs.conflict_stages)
-        if conflict is not None:
-            v, h, sep = conflict
-            return self._hold(k, own, f"conflict: plan {sep:.2f} m from V{v} in {h} step(s)", Health.HOLDING)
+        own_path = path_from(own.q, plan[: fs.conflict_stages])
+        # A neighbour may also stop where it is: a hold brakes at the autopilot's deceleration,
+        # and the others hear of it a tick later, still rolling its old plan forward.
+        found = [
+            (c, why)
+            for c, why in ((plan_conflict(own_path, paths, too_close, fs.conflict_stages), ""),
+                           (plan_conflict(own_path, stopped, too_close, fs.conflict_stages), " if it stops"))
+            if c is not None
+        ]  # fmt: skip
+        if found:
+            (v, h, sep), why = min(found, key=lambda f: f[0][2])
+            return self._hold(k, own, f"conflict: plan {sep:.2f} m from V{v}{why} in {h} step(s)", Health.HOLDING)
         packet = self._packet(k, own, plan, health)
         # where the leader is now: its k-1 broadcast moved by the input it applied at k-1
         ql = self.reference_q(k) if choice.leader == VIRTUAL_LEADER else step(leader_bc.q, leader_bc.plan[0])

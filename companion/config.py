@@ -112,6 +112,7 @@ class FailsafeConfig(_Strict):
     # conflict_stages steps, it is not flown: brake and hover this tick instead
     conflict_margin_m: Annotated[float, Field(ge=0, le=5)] = 0.15
     conflict_stages: Annotated[int, Field(ge=1, le=100)] = 2
+    conflict_if_stopped: bool = True  # also against each neighbour stopping where it is now
     solver_deadline_fraction: Annotated[float, Field(gt=0, le=0.9)] = 0.5  # of Ts
 
 

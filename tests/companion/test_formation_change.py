@@ -118,6 +118,10 @@ def test_pushed_formation_rules(service_agent) -> None:
 
 @pytest.fixture
 def service_agent(tmp_path: Path):
+    return _agent(tmp_path)
+
+
+def _agent(tmp_path: Path, failsafe: dict | None = None):
     from companion.agent import FormationAgent
     from companion.config import parse_vehicle_config
 
@@ -127,7 +131,7 @@ def service_agent(tmp_path: Path):
     (tmp_path / "key").write_text("ab" * 32)
     cfg = parse_vehicle_config(
         {"vehicle_id": 2, "fleet_file": "fleet.yaml", "mavlink": {"url": "udpin:127.0.0.1:15999"},
-         "peers": {"key_file": "key"}},
+         "peers": {"key_file": "key"}, "failsafe": failsafe or {}},
         "vehicle.yaml", tmp_path,
     )  # fmt: skip
     return FormationAgent(cfg)
@@ -166,3 +170,33 @@ def test_a_plan_that_would_meet_a_neighbour_is_not_flown(service_agent) -> None:
     assert (head_on.setpoint.forward, head_on.setpoint.left) == (0.0, 0.0)
     away = _tick_with_v3(service_agent, -0.8)  # the same neighbour flying away: flown as planned
     assert not away.record.get("hold"), away.record
+
+
+def test_a_plan_past_where_a_neighbour_is_now_is_not_flown(tmp_path: Path) -> None:
+    """Vehicle 2 flies east at 1 m/s; V3, 1 m ahead and 0.5 m to its left now, broadcast a plan
+    north, away from vehicle 2's path. Should V3 stop instead (a hold brakes at the autopilot's
+    deceleration, and the others hear of it a tick later), vehicle 2's plan passes 0.7 m from it:
+    not flown (failsafe.conflict_if_stopped); with the check off it is."""
+    from companion.agent import PeerView
+    from companion.state import Autopilot, Health, PeerPacket, VehicleState
+
+    def tick(agent):
+        k = 11
+        own = VehicleState(float(k), np.array([-4.5, 2.5, 4.0, 0.0]), np.array([1.0, 0.0, 0.0]), True, 4, True, True,
+                           Autopilot.ARDUPILOT)  # fmt: skip
+
+        def packet(v: int, q: list[float], plan_row: list[float]) -> PeerView:
+            pkt = PeerPacket(agent.fleet.model.fleet_id, v, k - 1, float(k - 1), np.array(q),
+                             np.tile(plan_row, (3, 1)), 1.0, 3, 4, Health.LINK_OK | Health.COMMANDING)  # fmt: skip
+            return PeerView(pkt, 0.9)
+
+        peers = {1: packet(1, [0.0, 0.0, 4.0, 0.0], [0.0, 0.0, 0.0, 0.0]),
+                 3: packet(3, [-3.5, 2.2, 4.0, 0.0], [0.0, 0.8, 0.0, 0.0])}  # fmt: skip
+        return agent.tick(k, own, peers, link_alive=True)
+
+    guarded = tick(_agent(tmp_path))
+    assert guarded.record.get("hold") is True, guarded.record
+    assert "V3 if it stops" in guarded.reason
+    assert (guarded.setpoint.forward, guarded.setpoint.left) == (0.0, 0.0)
+    unguarded = tick(_agent(tmp_path, {"conflict_if_stopped": False}))
+    assert not unguarded.record.get("hold") and unguarded.setpoint.forward > 1.0, unguarded.record

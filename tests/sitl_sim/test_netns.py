@@ -169,9 +169,9 @@ def flight30(tmp_path_factory):
 
 
 @pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss a flight before the per-neighbour slack came to 0.744 m (V3 flew "
-    "at V1 on data 3.95 s old: a neighbour silent for more than failsafe.neighbour_drop_s leaves the "
-    "collision set); since, 11 of 11 flights kept >= 0.75 m (0.80-1.65 m), too few to call it settled",
+    reason="issue 5, open: at 30 % loss one flight of 13 since the per-neighbour slack came to 0.367 m "
+    "(V5 at 2.4 m/s through V4, which had held: the plan was checked against V4's rolled-forward plan "
+    "only); with failsafe.conflict_if_stopped 2 of 2 flights kept >= 1.3 m, too few to call it settled",
     strict=False,
 )
 def test_paper_scenario_across_namespaces_at_30_percent_loss_keeps_apart(flight30) -> None:

@@ -241,14 +241,12 @@ class FormationAgent:
         own_path = path_from(own.q, plan[: fs.conflict_stages])
         # A neighbour may also stop where it is: a hold brakes at the autopilot's deceleration,
         # and the others hear of it a tick later, still rolling its old plan forward.
-        found = [
-            (c, why)
-            for c, why in ((plan_conflict(own_path, paths, too_close, fs.conflict_stages), ""),
-                           (plan_conflict(own_path, stopped, too_close, fs.conflict_stages), " if it stops"))
-            if c is not None
-        ]  # fmt: skip
-        if found:
-            (v, h, sep), why = min(found, key=lambda f: f[0][2])
+        conflict, why = plan_conflict(own_path, paths, too_close, fs.conflict_stages), ""
+        if_stopped = plan_conflict(own_path, stopped, too_close, fs.conflict_stages)
+        if if_stopped is not None and (conflict is None or if_stopped[2] < conflict[2]):
+            conflict, why = if_stopped, " if it stops"
+        if conflict is not None:
+            v, h, sep = conflict
             return self._hold(k, own, f"conflict: plan {sep:.2f} m from V{v}{why} in {h} step(s)", Health.HOLDING)
         packet = self._packet(k, own, plan, health)
         # where the leader is now: its k-1 broadcast moved by the input it applied at k-1

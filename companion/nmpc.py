@@ -351,8 +351,7 @@ class AgentController:
             lo, hi = (sol.lbx[:4], sol.ubx[:4]) if b == 0 else (-self._du_max, self._du_max)
             blocks[b] = np.clip(np.clip(blocks[b], prev + lo, prev + hi), self._neg_u, self._u_max)
             prev = blocks[b]
-        out = np.zeros_like(x)
-        out[:n_u] = np.diff(blocks, axis=0, prepend=u_applied[None]).ravel()
+        out = self._to_x(blocks[self._block_of], u_applied)  # slacks 0
         g = sol.constraints(out)
         if shape.n_slack:
             rows = g[shape.n_mag :].reshape(shape.n_slack, -1)

@@ -101,12 +101,20 @@ def tracking_margin(closing_mps: float, margin_m: float, lag_s: float) -> float:
 
 def neighbour_radius(base_radius: float, age_s: float, ts: float, margin_mps: float, accel_xy: float) -> float:
     """Data one tick old is what the law expects (tau = 1): base_radius holds the margin for a
-    neighbour that changes its plan within one step. Older data (a lost packet: the plan is
-    rolled forward, agent.align) widens it by accel_xy * age^2 / 2, how far a neighbour that
-    keeps its acceleration bounds can stray from the plan it sent, plus margin_mps per second
-    for what the bounds do not cover (gusts, a vehicle that left the formation)."""
-    age = max(age_s, ts)
-    return base_radius + 0.5 * accel_xy * (age * age - ts * ts) + margin_mps * (age - ts)
+    neighbour that changes its plan within one step (accel_xy * ts^2). Each further tick
+    without news (a lost packet: the plan is rolled forward, agent.align) adds that one-step
+    margin again, plus margin_mps per second for what the bounds do not cover (gusts, a vehicle
+    that left the formation).
+
+    Linear, not the worst case of a neighbour accelerating away from its plan for the whole age
+    (accel_xy * age^2 / 2, which this replaced): a rolled-forward plan strays from where the
+    neighbour is by about that much per tick (offline, 30 % loss, Ts = 1 s: p99 0.56 / 1.25 /
+    1.80 / 2.45 m at 2 / 3 / 4 / 5 ticks old, against 0.65 / 1.30 / 1.95 / 2.60 m here), while the
+    worst-case radius grew past the formation's own 2.8 m spacing at 3 ticks, so that at 30 %
+    loss settled vehicles pushed each other off their slots, and down the chain that never
+    settled (offline 9 of 12 runs converged with it, 12 of 12 with this)."""
+    extra = max(age_s, ts) - ts
+    return base_radius + (accel_xy * ts + margin_mps) * extra
 
 
 @dataclass(frozen=True)

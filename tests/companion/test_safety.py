@@ -40,8 +40,9 @@ def test_geofence_cylinder_and_band():
 def test_neighbour_radius_grows_with_age_beyond_one_tick():
     assert neighbour_radius(1.1, 0.1, 0.1, 2.0, 0.35) == pytest.approx(1.1)
     assert neighbour_radius(1.1, 0.05, 0.1, 2.0, 0.35) == pytest.approx(1.1)  # fresher than a tick: no less
-    assert neighbour_radius(1.1, 1.1, 0.1, 2.0, 0.35) == pytest.approx(1.1 + 0.175 * (1.21 - 0.01) + 2.0)
-    assert neighbour_radius(1.1, 2.0, 1.0, 0.3, 0.35) == pytest.approx(1.1 + 0.175 * 3 + 0.3)  # one packet lost
+    assert neighbour_radius(1.1, 1.1, 0.1, 2.0, 0.35) == pytest.approx(1.1 + (0.035 + 2.0) * 1.0)
+    assert neighbour_radius(1.1, 2.0, 1.0, 0.3, 0.35) == pytest.approx(1.1 + 0.35 + 0.3)  # one packet lost
+    assert neighbour_radius(1.1, 3.0, 1.0, 0.3, 0.35) == pytest.approx(1.1 + 2 * (0.35 + 0.3))  # two
 
 
 def chain() -> Formation:

@@ -1,0 +1,127 @@
+"""The whole companion logic of a fleet, in one process, over a lossy broadcast.
+
+Unlike `simulate` (the control law alone on the kinematic model), every vehicle here runs a
+`FormationAgent`: leader choice, data ages and grown radii, rolled-forward plans, conflict
+holds. Each packet reaches each other vehicle with probability 1 - loss (drawn per receiver,
+as a bridge dropping frames per port does), one tick late like on the wire, and each vehicle
+tracks its setpoint with a first-order velocity lag under an acceleration cap: the autopilot
+in outline, not the SITL. Seeded and fast (a paper run in about a second): it is where the
+agents' behaviour under loss is measured across many draws; the flights across network
+namespaces are where it is shown on real links.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .agent import FormationAgent, PeerView
+from .config import VehicleConfig, VehicleConfigModel
+from .scenario import Scenario
+from .state import PeerPacket, VehicleState
+
+TAKEOFF_M = 1.5  # the launcher takes a vehicle whose start is on the ground up to this height
+GUIDED = 4  # ArduCopter's GUIDED custom_mode, as a VehicleState carries it
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    lag_s: float = 0.5  # velocity response time constant (ArduCopter-like shaping: ~0.5 s)
+    accel_mps2: float = 2.5  # the autopilot's horizontal acceleration cap (WPNAV_ACCEL)
+    substeps: int = 20
+
+
+@dataclass
+class AgentRun:
+    errors: np.ndarray  # (K+1, N) formation error each vehicle's agent logged (held over a hold)
+    q: np.ndarray  # (K+1, N, 4) true configurations at the ticks
+    min_separation_m: float  # over every substep of the flight window and before it
+    holds: int  # hold decisions in the flight window
+    delivered: float  # share of packets that arrived
+
+    def converged(self, window: int = 20) -> bool:
+        """The netns tests' criterion: the last `window` steps' mean error within half the first's
+        and within a metre."""
+        first, last = self.errors[:window].mean(), self.errors[-window:].mean()
+        return bool(last < min(first / 2, 1.0))
+
+
+def _agent(scenario: Scenario, vehicle: int, failsafe: dict | None) -> FormationAgent:
+    model = VehicleConfigModel.model_validate({
+        "vehicle_id": vehicle, "fleet_file": "fleet.yaml", "mavlink": {"url": "udpin:127.0.0.1:14550"},
+        "peers": {"key_file": "fleet.key"}, "failsafe": failsafe or {},
+    })  # fmt: skip
+    return FormationAgent(VehicleConfig(model, scenario, b"\0" * 32, f"agent_sim vehicle {vehicle}"))
+
+
+def simulate_agents(
+    scenario: Scenario,
+    *,
+    loss: float,
+    seed: int,
+    pre_ticks: int = 15,
+    vehicle: VehicleModel = VehicleModel(),
+    failsafe: dict | None = None,
+) -> AgentRun:
+    """Fly `scenario` with one agent per vehicle from its start (ground starts at TAKEOFF_M):
+    `pre_ticks` before V0 starts, as the launcher's fleet gathers, then the K steps."""
+    if not 0.0 <= loss < 1.0:
+        raise ValueError(f"loss {loss}: a share in [0, 1)")
+    rng = np.random.default_rng(seed)
+    ids = scenario.vehicles
+    n, ts, steps = len(ids), scenario.controller.ts, scenario.model.steps
+    agents = {v: _agent(scenario, v, failsafe) for v in ids}
+    start = scenario.start_q()
+    pos = np.array([[start[v][0], start[v][1], max(start[v][2], TAKEOFF_M)] for v in ids])
+    psi = np.array([start[v][3] for v in ids], dtype=float)
+    vel = np.zeros((n, 3))
+    inbox: list[dict[int, PeerPacket]] = [{} for _ in ids]  # receiver index -> sender -> last packet
+    errors = np.zeros((steps + 1, n))
+    q_log = np.zeros((steps + 1, n, 4))
+    min_sep, holds, sent, arrived = math.inf, 0, 0, 0
+    dt = ts / vehicle.substeps
+    k0 = 1_000_000  # any tick number: the agents latch V0's start on their first tick
+    for j in range(-pre_ticks, steps + 1):
+        k = k0 + pre_ticks + j
+        commands: list[tuple[np.ndarray, float] | None] = []
+        packets: list[PeerPacket] = []
+        for i, v in enumerate(ids):
+            own = VehicleState(k * ts, np.array([*pos[i], psi[i]]), vel[i].copy(), True, GUIDED, True, True)
+            peers = {o: PeerView(p, (k - p.tick) * ts) for o, p in inbox[i].items()}
+            d = agents[v].tick(k, own, peers, link_alive=True)
+            if j >= 0:
+                q_log[j, i] = own.q
+                holds += bool(d.record.get("hold"))
+                err = d.record.get("formation_error_m")
+                errors[j, i] = err if err is not None else (errors[j - 1, i] if j else 0.0)
+            packets.append(d.packet)
+            sp = d.setpoint
+            if sp is None:
+                commands.append(None)
+            else:
+                c, s = math.cos(psi[i]), math.sin(psi[i])
+                commands.append((np.array([c * sp.forward - s * sp.left, s * sp.forward + c * sp.left, sp.up]),
+                                 sp.yaw_rate))  # fmt: skip
+        for i, packet in enumerate(packets):  # after every tick: none hears this tick's packets in it
+            for r in range(n):
+                if r != i:
+                    sent += 1
+                    if rng.random() >= loss:
+                        arrived += 1
+                        inbox[r][packet.vehicle_id] = packet
+        for _ in range(vehicle.substeps):
+            for i, cmd in enumerate(commands):
+                if cmd is None:
+                    continue
+                dv = (cmd[0] - vel[i]) * (dt / vehicle.lag_s)
+                cap, h = vehicle.accel_mps2 * dt, math.hypot(dv[0], dv[1])
+                if h > cap:
+                    dv[:2] *= cap / h
+                vel[i] += dv
+                psi[i] += cmd[1] * dt
+            pos += vel * dt
+            gaps = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+            min_sep = min(min_sep, float(gaps[np.triu_indices(n, 1)].min()))
+    return AgentRun(errors, q_log, min_sep, holds, arrived / sent if sent else 1.0)

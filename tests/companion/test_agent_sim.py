@@ -1,0 +1,45 @@
+"""The fleet's agents over a lossy broadcast, offline: many seeded draws of the loss."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.agent_sim import simulate_agents
+from companion.scenario import load_scenario
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_scenario(CONFIGS / "paper_v5.yaml")
+
+
+def test_without_loss_the_agents_fly_the_paper(paper) -> None:
+    run = simulate_agents(paper, loss=0.0, seed=0)
+    assert run.delivered == 1.0 and run.holds == 0
+    assert run.errors[:5].max() > 1.0  # the crossing start
+    assert run.errors[-1].max() < 0.15
+    assert run.min_separation_m >= paper.controller.safe_distance
+
+
+def test_at_30_percent_loss_every_draw_converges_and_keeps_apart(paper) -> None:
+    """Ten draws of the loss: in each the last 20 steps are within half the first 20's error and
+    within a metre, and no pair comes within the safe distance (the radii grown for stale data
+    are what this measures: grown by the worst case, 3 of these 10 draws never settled)."""
+    runs = [simulate_agents(paper, loss=0.3, seed=s) for s in range(10)]
+    delivered = np.array([r.delivered for r in runs])
+    assert np.all(np.abs(delivered - 0.7) < 0.03), delivered
+    last20 = [round(float(r.errors[-20:].mean()), 3) for r in runs]
+    assert all(r.converged() for r in runs), last20
+    assert max(last20) < 0.3, last20
+    seps = [round(r.min_separation_m, 3) for r in runs]
+    assert min(seps) >= paper.controller.safe_distance, seps
+
+
+def test_a_loss_outside_zero_to_one_is_refused(paper) -> None:
+    with pytest.raises(ValueError, match="loss 1.0"):
+        simulate_agents(paper, loss=1.0, seed=0)

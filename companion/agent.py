@@ -14,7 +14,7 @@ import numpy as np
 
 from .config import VehicleConfig
 from .formation import VIRTUAL_LEADER, Formation, FormationError, check_same_tree
-from .geometry import formation_vector, path_from, rollout, step
+from .geometry import braking_path, formation_vector, path_from, rollout, step, step_velocity
 from .nmpc import AgentController, Broadcast, Fallback, Neighbour, NmpcResult
 from .safety import (
     FenceState,
@@ -208,7 +208,7 @@ class FormationAgent:
         else:
             leader_bc = align(peers[choice.leader].packet, k, self.p)
         self.controller.set_d_bar(choice.d_bar)
-        neighbours, ages, paths, stopped = [], {}, {}, {}
+        neighbours, ages, paths, stops = [], {}, {}, {}
         for v in self.others:
             pv = peers.get(v)
             if pv is None or pv.age_s > fs.neighbour_drop_s:
@@ -227,7 +227,11 @@ class FormationAgent:
                 # plan[1:] from now on, its last input held; only the stages the check looks at
                 paths[v] = path_from(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]])[: fs.conflict_stages])
                 if fs.conflict_if_stopped:
-                    stopped[v] = np.repeat(q_now[None], fs.conflict_stages + 1, axis=0)
+                    # a hold may start now; with data two ticks old, it may have started a tick ago
+                    stops[v] = [(q_now, step_velocity(bc.q, bc.plan[0], self.ts), 0.0)]
+                    if pv.packet.tick <= k - 2:
+                        pk = pv.packet
+                        stops[v].append((bc.q, step_velocity(pk.q, pk.plan[0], self.ts), self.ts))
         deadline = fs.solver_deadline_fraction * self.ts
         result = self.controller.solve(own.q, self._mem.u_applied, leader_bc, neighbours, deadline_s=deadline)
         sp, cut = clamp(Setpoint.from_input(result.u0, self.ts), self.cfg.model.limits)
@@ -239,10 +243,8 @@ class FormationAgent:
         plan[0] = self._mem.u_applied  # what was actually applied, clamp included
         too_close = self.fleet.controller.safe_distance + fs.conflict_margin_m
         own_path = path_from(own.q, plan[: fs.conflict_stages])
-        # A neighbour may also stop where it is: a hold brakes at the autopilot's deceleration,
-        # and the others hear of it a tick later, still rolling its old plan forward.
         conflict, why = plan_conflict(own_path, paths, too_close, fs.conflict_stages), ""
-        if_stopped = plan_conflict(own_path, stopped, too_close, fs.conflict_stages)
+        if_stopped = self._stop_conflict(own.q, plan[0], stops, too_close)
         if if_stopped is not None and (conflict is None or if_stopped[2] < conflict[2]):
             conflict, why = if_stopped, " if it stops"
         if conflict is not None:
@@ -254,6 +256,26 @@ class FormationAgent:
         record = self._record(k, own, sp, result, choice.leader, ql, ages, choice.reason, cut)
         record["formation_version"] = version
         return Decision(k, sp, packet, record, choice.reason, result)
+
+    def _stop_conflict(self, q: np.ndarray, u0: np.ndarray, stops: dict, too_close: float):
+        """plan_conflict for neighbours that start a hold (brake at the autopilot's deceleration)
+        from now or from a tick ago, this vehicle flying its first step and then braking too: it
+        hears of a hold one tick later. Each path runs until both have stopped."""
+        fs = self.cfg.model.failsafe
+        a, delay, ts = fs.brake_decel_mps2, fs.brake_delay_s, self.ts
+        m = 1 + math.ceil((delay + self.cfg.model.limits.max_speed_mps / a) / ts)
+        own = np.vstack([q[:3], braking_path(step(q, u0), step_velocity(q, u0, ts), a, delay, ts * np.arange(m))])
+        worst = None
+        for i in range(2):  # from now; from a tick ago
+            paths = {
+                v: braking_path(c[i][0], c[i][1], a, delay, c[i][2] + ts * np.arange(m + 1))
+                for v, c in stops.items()
+                if len(c) > i
+            }
+            found = plan_conflict(own, paths, too_close, m)
+            if found is not None and (worst is None or found[2] < worst[2]):
+                worst = found
+        return worst
 
     def _packet(self, k: int, own: VehicleState, plan: np.ndarray, health: Health) -> PeerPacket:
         return PeerPacket(
@@ -277,10 +299,14 @@ class FormationAgent:
         return Decision(k, None, packet, record, reason)
 
     def _hold(self, k: int, own: VehicleState, reason: str, flag: Health) -> Decision:
-        """Brake to zero velocity and hover (the autopilot decelerates within its limits)."""
+        """Brake to zero velocity and hover (the autopilot decelerates within its limits). The
+        packet's plan is that braking, so that the others predict where the vehicle stops."""
         self.controller.reset()
         self._mem.u_applied = np.zeros(4)
-        packet = self._packet(k, own, np.zeros((self.p, 4)), Health.LINK_OK | Health.COMMANDING | flag)
+        fs = self.cfg.model.failsafe
+        path = braking_path(own.q, own.vel_enu, fs.brake_decel_mps2, fs.brake_delay_s, self.ts * np.arange(self.p + 1))
+        plan = np.array([body_input(d / self.ts, own.q[3], self.ts) for d in np.diff(path, axis=0)])
+        packet = self._packet(k, own, plan, Health.LINK_OK | Health.COMMANDING | flag)
         record = {"k": k, "t": own.time_s, "q": own.q, "commanding": True, "hold": True, "reason": reason}
         return Decision(k, Setpoint.zero(), packet, record, reason)
 

@@ -112,7 +112,14 @@ class FailsafeConfig(_Strict):
     # conflict_stages steps, it is not flown: brake and hover this tick instead
     conflict_margin_m: Annotated[float, Field(ge=0, le=5)] = 0.15
     conflict_stages: Annotated[int, Field(ge=1, le=100)] = 2
-    conflict_if_stopped: bool = True  # also against each neighbour stopping where it is now
+    # also against each neighbour braking to a stop (a hold) from now, or from a tick ago when
+    # its data is two ticks old, while this vehicle flies its first step and then brakes too
+    # (it hears of the hold a tick later)
+    conflict_if_stopped: bool = True
+    # how a hold brakes: the autopilot's horizontal deceleration (ArduCopter WPNAV_ACCEL 250 cm/s/s,
+    # PX4 MPC_ACC_HOR 3 m/s/s) after a delay for its jerk-limited onset and the setpoint's latency
+    brake_decel_mps2: Annotated[float, Field(gt=0, le=20)] = 2.5
+    brake_delay_s: Annotated[float, Field(ge=0, le=5)] = 0.3
     solver_deadline_fraction: Annotated[float, Field(gt=0, le=0.9)] = 0.5  # of Ts
 
 

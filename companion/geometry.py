@@ -20,6 +20,8 @@ __all__ = [
     "offset_to_dbar",
     "place_follower",
     "wrap_angle",
+    "step_velocity",
+    "braking_path",
 ]
 
 
@@ -59,6 +61,23 @@ def path_from(q: np.ndarray, inputs: np.ndarray) -> np.ndarray:
     """q_k and the configurations reached from it under inputs: (n + 1) x 4, row 0 now."""
     q = np.asarray(q, dtype=float)
     return np.vstack([q, rollout(q, inputs)])
+
+
+def step_velocity(q: np.ndarray, u: np.ndarray, ts: float) -> np.ndarray:
+    """The earth-frame velocity (x, y, z; m/s) of the step from q under input u."""
+    return (step(q, u)[:3] - np.asarray(q, dtype=float)[:3]) / ts
+
+
+def braking_path(p0: np.ndarray, v0: np.ndarray, decel: float, delay_s: float, times: np.ndarray) -> np.ndarray:
+    """Positions (len(times) x 3) at `times` after p0 of a vehicle moving at v0 that keeps it for
+    delay_s, then brakes along it at `decel` to a stop."""
+    p0, v0 = np.asarray(p0, dtype=float)[:3], np.asarray(v0, dtype=float)[:3]
+    t = np.asarray(times, dtype=float)[:, None]
+    speed = float(np.linalg.norm(v0))
+    coast = np.minimum(t, delay_s)
+    s = np.clip(t - delay_s, 0.0, speed / decel)
+    slowing = 0.5 * decel * s * s * (v0 / speed if speed > 0 else 0.0)
+    return p0 + v0 * (coast + s) - slowing
 
 
 def formation_vector(q_leader: np.ndarray, q_follower: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ from companion.formation import Formation, FormationError, Offset, Slot
 from companion.report import compute_metrics
 from companion.scenario import ScenarioError, load_scenario, parse_scenario
 from companion.simulate import simulate
+from companion.state import Health
 
 V = [
     {"id": 1, "leader": 0},
@@ -173,10 +174,11 @@ def test_a_plan_that_would_meet_a_neighbour_is_not_flown(service_agent) -> None:
 
 
 def test_a_plan_past_where_a_neighbour_is_now_is_not_flown(tmp_path: Path) -> None:
-    """Vehicle 2 flies east at 1 m/s; V3, 1 m ahead and 0.5 m to its left now, broadcast a plan
-    north, away from vehicle 2's path. Should V3 stop instead (a hold brakes at the autopilot's
-    deceleration, and the others hear of it a tick later), vehicle 2's plan passes 0.7 m from it:
-    not flown (failsafe.conflict_if_stopped); with the check off it is."""
+    """Vehicle 2 flies east at 1 m/s; V3, 1 m ahead and 0.4 m to its left now, broadcast a plan
+    north, away from vehicle 2's path. Should V3 start a hold now (it brakes at the autopilot's
+    deceleration, and the others hear of it a tick later), vehicle 2's first step and its own
+    braking after it pass about 0.8 m from where V3 stops: not flown
+    (failsafe.conflict_if_stopped); with the check off it is."""
     from companion.agent import PeerView
     from companion.state import Autopilot, Health, PeerPacket, VehicleState
 
@@ -191,7 +193,7 @@ def test_a_plan_past_where_a_neighbour_is_now_is_not_flown(tmp_path: Path) -> No
             return PeerView(pkt, 0.9)
 
         peers = {1: packet(1, [0.0, 0.0, 4.0, 0.0], [0.0, 0.0, 0.0, 0.0]),
-                 3: packet(3, [-3.5, 2.2, 4.0, 0.0], [0.0, 0.8, 0.0, 0.0])}  # fmt: skip
+                 3: packet(3, [-3.5, 2.1, 4.0, 0.0], [0.0, 0.8, 0.0, 0.0])}  # fmt: skip
         return agent.tick(k, own, peers, link_alive=True)
 
     guarded = tick(_agent(tmp_path))
@@ -200,3 +202,29 @@ def test_a_plan_past_where_a_neighbour_is_now_is_not_flown(tmp_path: Path) -> No
     assert (guarded.setpoint.forward, guarded.setpoint.left) == (0.0, 0.0)
     unguarded = tick(_agent(tmp_path, {"conflict_if_stopped": False}))
     assert not unguarded.record.get("hold") and unguarded.setpoint.forward > 1.0, unguarded.record
+
+
+def test_a_neighbour_may_have_started_its_hold_a_tick_ago(tmp_path: Path) -> None:
+    """Vehicle 2 at 1 m/s east; V3's data is two ticks old: rolled forward it has crossed vehicle
+    2's path and is 1 m past it, but it may have started a hold a tick ago, on the path. Only
+    that case conflicts; the hold's own broadcast is its braking, not a stop on the spot."""
+    from companion.geometry import step
+    from companion.state import Autopilot, VehicleState
+
+    agent = _agent(tmp_path)
+    q = np.array([-4.5, 2.5, 4.0, 0.0])
+    u0 = np.array([1.0, 0.0, 0.0, 0.0])  # one step east at 1 m/s, then (on hearing) braking
+    now = (np.array([-3.0, 3.5, 4.0, 0.0]), np.array([0.0, 1.0, 0.0]), 0.0)
+    tick_ago = (np.array([-3.0, 2.5, 4.0, 0.0]), np.array([0.0, 1.0, 0.0]), 1.0)
+    assert agent._stop_conflict(q, u0, {3: [now]}, 0.9) is None
+    v, h, sep = agent._stop_conflict(q, u0, {3: [now, tick_ago]}, 0.9)
+    assert v == 3 and sep < 0.6, (h, sep)
+
+    own = VehicleState(11.0, q, np.array([1.0, 0.0, 0.0]), True, 4, True, True, Autopilot.ARDUPILOT)
+    held = agent._hold(11, own, "test", Health.HOLDING)
+    end = q
+    for u in held.packet.plan:
+        end = step(end, u)
+    fs = agent.cfg.model.failsafe  # 1 m/s: coasting for the onset, then v^2 / 2a
+    assert end[0] - q[0] == pytest.approx(fs.brake_delay_s + 1.0 / (2 * fs.brake_decel_mps2))
+    assert np.all(held.packet.plan[-1] == 0.0) and held.setpoint == held.setpoint.zero()

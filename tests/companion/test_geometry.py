@@ -73,3 +73,16 @@ def test_rollout_is_the_model_step_by_step():
             expected.append(qq)
         np.testing.assert_allclose(rollout(q, inputs), np.array(expected), atol=1e-12)
     assert rollout(q, np.zeros((0, 4))).shape == (0, 4)
+
+
+def test_braking_path_coasts_for_the_delay_then_stops_at_v_squared_over_2a() -> None:
+    from companion.geometry import braking_path
+
+    t = np.array([0.0, 0.3, 1.0, 5.0])
+    path = braking_path(np.array([1.0, 2.0, 3.0]), np.array([2.0, 0.0, 0.0]), 2.5, 0.3, t)
+    assert path[0] == pytest.approx([1.0, 2.0, 3.0])
+    assert path[1] == pytest.approx([1.6, 2.0, 3.0])  # coasting at 2 m/s
+    assert path[2, 0] == pytest.approx(1.6 + 2.0 * 0.7 - 0.5 * 2.5 * 0.7**2)  # braking
+    assert path[3] == pytest.approx([1.6 + 4.0 / 5.0, 2.0, 3.0])  # stopped after 0.8 s of it
+    still = braking_path(np.zeros(3), np.zeros(3), 2.5, 0.3, t)
+    assert np.all(still == 0.0)

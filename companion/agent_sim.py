@@ -122,6 +122,8 @@ def simulate_agents(
                 vel[i] += dv
                 psi[i] += cmd[1] * dt
             pos += vel * dt
+            grounded = pos[:, 2] < 0.0  # the ground: a vehicle pushed down onto it stops there
+            pos[grounded, 2], vel[grounded, 2] = 0.0, np.maximum(vel[grounded, 2], 0.0)
             gaps = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
             min_sep = min(min_sep, float(gaps[np.triu_indices(n, 1)].min()))
     return AgentRun(errors, q_log, min_sep, holds, arrived / sent if sent else 1.0)

@@ -96,7 +96,7 @@ class LeaderLost(StrEnum):
 
 
 class FailsafeConfig(_Strict):
-    leader_grace_ticks: Annotated[int, Field(ge=0, le=50)] = 3
+    leader_grace_ticks: Annotated[int, Field(ge=0, le=50)] = 5
     leader_lost: LeaderLost = LeaderLost.HOLD
     # beyond the plan-deviation bound (safety.neighbour_radius), radius growth per second of age
     neighbour_margin_mps: Annotated[float, Field(ge=0)] = 0.3

@@ -153,6 +153,9 @@ def _offset_between(q_leader: np.ndarray, q_follower: np.ndarray) -> tuple[float
     return (forward, right, float(q_follower[2] - q_leader[2]), float(q_follower[3] - q_leader[3]))
 
 
+SEPARATING_TOL_M = 0.01  # a plan this little closer than now still counts as not closing in
+
+
 def plan_conflict(
     own_path: np.ndarray, others: dict[int, np.ndarray], distance: float, stages: int
 ) -> tuple[int, int, float] | None:
@@ -166,7 +169,12 @@ def plan_conflict(
     The soft form gives up safety margin at a price, and it plans against the radii grown for
     stale data, not against the neighbours' fresh plans, so a plan may still end up this close
     (a dodge from a neighbour's stale, rolled-forward position into its real one, seen at 30 %
-    loss: two vehicles 0.05 m apart); it is one the vehicle must not fly."""
+    loss: two vehicles 0.05 m apart); it is one the vehicle must not fly.
+
+    Only a plan that brings the two closer than they are now counts: once inside `distance`
+    (a crossing that went wrong), every plan passes within it at its first instant, and two
+    vehicles that refused every plan held side by side, 0.7 m apart, for 26 s of a 30 % loss
+    flight, the plans that would have taken them apart refused with the rest."""
     worst: tuple[int, int, float] | None = None
     for v, path in others.items():
         m = min(stages, len(own_path) - 1, len(path) - 1)
@@ -177,6 +185,7 @@ def plan_conflict(
         t = np.clip(-np.einsum("ij,ij->i", r0, dr) / np.maximum(np.einsum("ij,ij->i", dr, dr), 1e-12), 0.0, 1.0)
         sep = np.hypot(*(r0 + dr * t[:, None]).T)
         h = int(np.argmin(sep))
-        if sep[h] < distance and (worst is None or sep[h] < worst[2]):
+        closing = sep[h] < np.hypot(*rel[0]) - SEPARATING_TOL_M
+        if sep[h] < distance and closing and (worst is None or sep[h] < worst[2]):
             worst = (v, h + 1, float(sep[h]))
     return worst

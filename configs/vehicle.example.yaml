@@ -29,15 +29,18 @@ geofence:                         # a cylinder around the datum; outside: brake 
   max_alt_m: 60
 
 failsafe:
-  leader_grace_ticks: 3           # predict a silent leader from its last plan this many ticks
+  leader_grace_ticks: 5           # predict a silent leader from its last plan this many ticks
   leader_lost: hold               # hold | follow_leaders_leader (composed offset; never an unconfigured vehicle)
-  neighbour_margin_mps: 0.3       # a neighbour's radius grows with its data's age: by a_max * age^2 / 2 (how far
-                                  # it can stray from the plan it sent) plus this per second
+  neighbour_margin_mps: 0.3       # a neighbour's radius grows with its data's age: by the one-step margin
+                                  # (a_max * Ts^2) again per tick without news, plus this per second
   tracking_margin_m: 0.3          # added to every collision radius in flight (position hold error, GPS)
   tracking_lag_s: 0.7             # plus this times the speed at which two vehicles close in: the autopilot's lag
   neighbour_drop_s: 3.0           # then it is dropped from the collision set
   conflict_margin_m: 0.15         # a solved plan within safe distance + this of a neighbour's fresh plan
   conflict_stages: 2              # in its first this many steps is not flown: brake and hover instead
+  conflict_if_stopped: true       # also: a neighbour starting a hold now (or a tick ago, its data 2 ticks old)
+  brake_decel_mps2: 2.5           # how a hold brakes: the autopilot's deceleration (WPNAV_ACCEL, MPC_ACC_HOR)
+  brake_delay_s: 0.3              # after this onset (jerk limit, setpoint latency)
   solver_deadline_fraction: 0.5   # of Ts; past it the solve is a fallback
 
 autonomy:

@@ -113,3 +113,18 @@ def test_plan_conflict_sees_a_pass_between_two_step_instants() -> None:
     # the same pass, the neighbour moving along with the vehicle: never closer than 1.2 m
     along = hovering + np.array([[0.0, 0, 0, 0], [2.4, 0, 0, 0], [4.8, 0, 0, 0]])
     assert plan_conflict(own, {7: along}, 0.9, 2) is None
+
+
+def test_plan_conflict_lets_two_vehicles_already_too_close_move_apart() -> None:
+    """0.7 m apart, inside the 0.9 m the check keeps: a plan away is flown, one that keeps the
+    distance too; one that closes in further is not."""
+    here = np.array([[0.0, 0.0, 3.0, 0.0]] * 3)
+    other = here + np.array([0.7, 0.0, 0.0, 0.0])
+    away = np.array([[0.0, 0.0, 3.0, 0.0], [-0.5, 0.0, 3.0, 0.0], [-1.0, 0.0, 3.0, 0.0]])
+    around = np.array([[0.0, 0.0, 3.0, 0.0], [0.0, 0.5, 3.0, 0.0], [0.0, 1.0, 3.0, 0.0]])
+    closer = np.array([[0.0, 0.0, 3.0, 0.0], [0.3, 0.0, 3.0, 0.0], [0.3, 0.0, 3.0, 0.0]])
+    assert plan_conflict(away, {2: other}, 0.9, 2) is None
+    assert plan_conflict(around, {2: other}, 0.9, 2) is None
+    assert plan_conflict(here, {2: other}, 0.9, 2) is None  # hovering where it is: nothing worse
+    v, h, sep = plan_conflict(closer, {2: other}, 0.9, 2)
+    assert (v, h) == (2, 1) and sep == pytest.approx(0.4)

@@ -168,28 +168,20 @@ def flight30(tmp_path_factory):
         _remove_leftovers(name)
 
 
-@pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss one flight of 13 since the per-neighbour slack came to 0.367 m "
-    "(V5 at 2.4 m/s through V4, which had held: the plan was checked against V4's rolled-forward plan "
-    "only); with failsafe.conflict_if_stopped 2 of 2 flights kept >= 1.3 m, too few to call it settled",
-    strict=False,
-)
 def test_paper_scenario_across_namespaces_at_30_percent_loss_keeps_apart(flight30) -> None:
-    """Lands, never a pair closer than the safe distance (truth), the loss in the statistics."""
+    """Lands, never a pair closer than the safe distance (truth), the loss in the statistics.
+    (Was xfail until 2026-12-17: a 0.367 m pass by a vehicle that had held, and a pair that
+    held side by side 0.71 m apart; see safety.plan_conflict and the stop check.)"""
     m30, _ = flight30
     _check_common(m30, 0.30)
 
 
-@pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss 4 of 5 flights on 2026-12-16 converged; in the fifth, "
-    "vehicles far off their slots crossed a follower on its own, whose radii for them (grown for data "
-    "2-3 s old and for the closing speed) pushed it 11 m off, and the chain's headings drifted by 1.2-1.5 "
-    "rad (the follower-frame offsets let a large position error trade heading)",
-    strict=False,
-)
 def test_paper_scenario_across_namespaces_at_30_percent_loss_converges(flight30) -> None:
     """The formation still converges: the last 20 steps within half the error of the first 20 and
-    within a metre (single ticks jump when packets are lost, so no last-tick bound)."""
+    within a metre (single ticks jump when packets are lost, so no last-tick bound). Was xfail
+    until 2026-12-17: radii grown by the worst case for stale data pushed settled vehicles off
+    their slots, and holds on a silent leader braked vehicles mid-formation (safety.neighbour_radius,
+    failsafe.leader_grace_ticks); 8 of 8 flights converged after both changes."""
     _, out = flight30
     err = _errors(out)
     assert err[:20].max() > 2.0  # it did start off its slots

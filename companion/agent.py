@@ -30,6 +30,8 @@ from .safety import (
 )
 from .state import Health, PeerPacket, VehicleState
 
+FLOOR_CLIMB_MPS = 0.5  # how fast a vehicle under the geofence floor climbs back to it
+
 
 @dataclass(frozen=True)
 class PeerView:
@@ -198,6 +200,12 @@ class FormationAgent:
         fence, fence_why = geofence(own.q, self.cfg.model.geofence, own.airborne)
         if fence is FenceState.OUTSIDE:
             return self._hold(k, own, f"geofence: {fence_why}", Health.GEOFENCE)
+        if fence is FenceState.BELOW:
+            # A companion that takes over just after liftoff, or a vehicle pushed down, would
+            # otherwise hover a few centimetres up for the rest of the flight (seen at 30 % loss:
+            # a vehicle's first tick came at 0.4 m of its takeoff, and it held at 0.1 m).
+            up = min(FLOOR_CLIMB_MPS, self.cfg.model.limits.max_climb_mps)
+            return self._hold(k, own, f"geofence: {fence_why}: climbing", Health.GEOFENCE, climb_mps=up)
         if choice.leader is None:
             return self._hold(k, own, choice.reason, Health.HOLDING)
         if self.ground_hold is not None:
@@ -298,17 +306,20 @@ class FormationAgent:
         record = {"k": k, "t": own.time_s, "q": own.q, "commanding": False, "reason": reason}
         return Decision(k, None, packet, record, reason)
 
-    def _hold(self, k: int, own: VehicleState, reason: str, flag: Health) -> Decision:
-        """Brake to zero velocity and hover (the autopilot decelerates within its limits). The
-        packet's plan is that braking, so that the others predict where the vehicle stops."""
+    def _hold(self, k: int, own: VehicleState, reason: str, flag: Health, climb_mps: float = 0.0) -> Decision:
+        """Brake to zero velocity and hover (the autopilot decelerates within its limits), or
+        climb straight up at climb_mps. The packet's plan is that braking, so that the others
+        predict where the vehicle stops."""
         self.controller.reset()
-        self._mem.u_applied = np.zeros(4)
+        self._mem.u_applied = np.array([0.0, 0.0, climb_mps * self.ts, 0.0])
         fs = self.cfg.model.failsafe
         path = braking_path(own.q, own.vel_enu, fs.brake_decel_mps2, fs.brake_delay_s, self.ts * np.arange(self.p + 1))
         plan = np.array([body_input(d / self.ts, own.q[3], self.ts) for d in np.diff(path, axis=0)])
+        if climb_mps:
+            plan[:, 2] = climb_mps * self.ts
         packet = self._packet(k, own, plan, Health.LINK_OK | Health.COMMANDING | flag)
         record = {"k": k, "t": own.time_s, "q": own.q, "commanding": True, "hold": True, "reason": reason}
-        return Decision(k, Setpoint.zero(), packet, record, reason)
+        return Decision(k, Setpoint(0.0, 0.0, climb_mps, 0.0), packet, record, reason)
 
     def _record(self, k, own, sp, result, leader, q_leader, ages, reason, cut) -> dict:
         d = formation_vector(q_leader, own.q)

@@ -57,6 +57,7 @@ def clamp(sp: Setpoint, limits: LimitsConfig) -> tuple[Setpoint, bool]:
 class FenceState(StrEnum):
     INSIDE = "inside"
     OUTSIDE = "outside"
+    BELOW = "below"  # airborne under the floor: climb back to it, do not hover near the ground
 
 
 def geofence(q: np.ndarray, fence: GeofenceConfig, airborne: bool) -> tuple[FenceState, str]:
@@ -67,7 +68,7 @@ def geofence(q: np.ndarray, fence: GeofenceConfig, airborne: bool) -> tuple[Fenc
     if q[2] > fence.max_alt_m:
         return FenceState.OUTSIDE, f"altitude {q[2]:.1f} m above the fence ceiling {fence.max_alt_m} m"
     if airborne and q[2] < fence.min_alt_m:
-        return FenceState.OUTSIDE, f"altitude {q[2]:.1f} m below the fence floor {fence.min_alt_m} m"
+        return FenceState.BELOW, f"altitude {q[2]:.1f} m below the fence floor {fence.min_alt_m} m"
     return FenceState.INSIDE, ""
 
 

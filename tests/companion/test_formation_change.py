@@ -228,3 +228,28 @@ def test_a_neighbour_may_have_started_its_hold_a_tick_ago(tmp_path: Path) -> Non
     fs = agent.cfg.model.failsafe  # 1 m/s: coasting for the onset, then v^2 / 2a
     assert end[0] - q[0] == pytest.approx(fs.brake_delay_s + 1.0 / (2 * fs.brake_decel_mps2))
     assert np.all(held.packet.plan[-1] == 0.0) and held.setpoint == held.setpoint.zero()
+
+
+def test_under_the_fence_floor_a_vehicle_climbs_back_instead_of_hovering(tmp_path: Path) -> None:
+    """A companion whose first tick comes 0.3 m into its vehicle's takeoff: it does not fly the
+    law down there, nor hold a few centimetres up: it climbs straight up, slowly, and says why."""
+    from companion.agent import FLOOR_CLIMB_MPS, PeerView
+    from companion.state import Autopilot, PeerPacket, VehicleState
+
+    agent = _agent(tmp_path)
+    k = 11
+    own = VehicleState(float(k), np.array([-2.5, 2.5, 0.3, 0.0]), np.array([0.2, 0.0, 0.5]), True, 4, True, True,
+                       Autopilot.ARDUPILOT)  # fmt: skip
+    lead = PeerPacket(agent.fleet.model.fleet_id, 1, k - 1, float(k - 1), np.array([0.0, 0.0, 4.0, 0.0]),
+                      np.zeros((3, 4)), 1.0, 3, 4, Health.LINK_OK | Health.COMMANDING)  # fmt: skip
+    d = agent.tick(k, own, {1: PeerView(lead, 0.9)}, link_alive=True)
+    assert "below the fence floor" in d.reason and "climbing" in d.reason
+    assert (d.setpoint.forward, d.setpoint.left, d.setpoint.yaw_rate) == (0.0, 0.0, 0.0)
+    assert d.setpoint.up == FLOOR_CLIMB_MPS
+    assert np.all(d.packet.plan[:, 2] > 0) and d.packet.health & Health.GEOFENCE
+    own_up = VehicleState(float(k + 1), np.array([-2.5, 2.5, 1.0, 0.0]), np.zeros(3), True, 4, True, True,
+                          Autopilot.ARDUPILOT)  # fmt: skip
+    lead2 = PeerPacket(agent.fleet.model.fleet_id, 1, k, float(k), np.array([0.0, 0.0, 4.0, 0.0]),
+                       np.zeros((3, 4)), 1.0, 3, 4, Health.LINK_OK | Health.COMMANDING)  # fmt: skip
+    again = agent.tick(k + 1, own_up, {1: PeerView(lead2, 0.9)}, link_alive=True)
+    assert "fence" not in again.reason and not again.record.get("hold")  # above it: the law flies

@@ -33,7 +33,7 @@ def test_geofence_cylinder_and_band():
     assert geofence(np.array([50, 50, 10, 0]), f, True)[0] is FenceState.INSIDE
     assert geofence(np.array([80, 80, 10, 0]), f, True)[0] is FenceState.OUTSIDE
     assert geofence(np.array([0, 0, 31, 0]), f, True)[0] is FenceState.OUTSIDE
-    assert geofence(np.array([0, 0, 0.2, 0]), f, True)[0] is FenceState.OUTSIDE
+    assert geofence(np.array([0, 0, 0.2, 0]), f, True)[0] is FenceState.BELOW
     assert geofence(np.array([0, 0, 0.2, 0]), f, False)[0] is FenceState.INSIDE  # on the ground
 
 

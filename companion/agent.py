@@ -102,6 +102,10 @@ class FormationAgent:
         self._pushed: list[tuple[int, int, Formation]] = []  # (apply tick, version, formation), by tick
         self._last_tick: int | None = None
         self.ground_hold: str | None = None  # a ground station's "hold": brake and hover until resumed
+        fs = cfg.model.failsafe  # the stop check looks until both have stopped from full speed
+        self._stop_stages = 1 + math.ceil(
+            (fs.brake_delay_s + cfg.model.limits.max_speed_mps / fs.brake_decel_mps2) / self.ts
+        )
 
     # ------------------------------------------------------------------ the formation in effect
     def schedule_formation(
@@ -236,10 +240,10 @@ class FormationAgent:
                 paths[v] = path_from(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]])[: fs.conflict_stages])
                 if fs.conflict_if_stopped:
                     # a hold may start now; with data two ticks old, it may have started a tick ago
-                    stops[v] = [(q_now, step_velocity(bc.q, bc.plan[0], self.ts), 0.0)]
+                    stops[v] = [self._braking(q_now, step_velocity(bc.q, bc.plan[0], self.ts), 0.0)]
                     if pv.packet.tick <= k - 2:
                         pk = pv.packet
-                        stops[v].append((bc.q, step_velocity(pk.q, pk.plan[0], self.ts), self.ts))
+                        stops[v].append(self._braking(bc.q, step_velocity(pk.q, pk.plan[0], self.ts), self.ts))
         deadline = fs.solver_deadline_fraction * self.ts
         result = self.controller.solve(own.q, self._mem.u_applied, leader_bc, neighbours, deadline_s=deadline)
         sp, cut = clamp(Setpoint.from_input(result.u0, self.ts), self.cfg.model.limits)
@@ -265,25 +269,25 @@ class FormationAgent:
         record["formation_version"] = version
         return Decision(k, sp, packet, record, choice.reason, result)
 
-    def _stop_conflict(self, q: np.ndarray, u0: np.ndarray, stops: dict, too_close: float):
-        """plan_conflict for neighbours that start a hold (brake at the autopilot's deceleration)
-        from now or from a tick ago, this vehicle flying its first step and then braking too: it
-        hears of a hold one tick later. Each path runs until both have stopped."""
+    def _braking(self, p0: np.ndarray, v0: np.ndarray, since_s: float) -> np.ndarray:
+        """Positions now and at each of the stop check's instants of a vehicle that began a hold
+        (braking at the autopilot's deceleration) since_s ago, from p0 at v0."""
         fs = self.cfg.model.failsafe
-        a, delay, ts = fs.brake_decel_mps2, fs.brake_delay_s, self.ts
-        m = 1 + math.ceil((delay + self.cfg.model.limits.max_speed_mps / a) / ts)
-        own = np.vstack([q[:3], braking_path(step(q, u0), step_velocity(q, u0, ts), a, delay, ts * np.arange(m))])
-        worst = None
-        for i in range(2):  # from now; from a tick ago
-            paths = {
-                v: braking_path(c[i][0], c[i][1], a, delay, c[i][2] + ts * np.arange(m + 1))
-                for v, c in stops.items()
-                if len(c) > i
-            }
-            found = plan_conflict(own, paths, too_close, m)
-            if found is not None and (worst is None or found[2] < worst[2]):
-                worst = found
-        return worst
+        times = since_s + self.ts * np.arange(self._stop_stages + 1)
+        return braking_path(p0, v0, fs.brake_decel_mps2, fs.brake_delay_s, times)
+
+    def _stop_conflict(self, q: np.ndarray, u0: np.ndarray, stops: dict[int, list[np.ndarray]], too_close: float):
+        """plan_conflict against neighbours braking to a stop (`stops`: their paths from
+        _braking), this vehicle flying its first step and then braking too: it hears of a hold
+        one tick later."""
+        own = np.vstack([q[:3], self._braking(step(q, u0), step_velocity(q, u0, self.ts), 0.0)[:-1]])
+        found = [
+            c
+            for v, paths in stops.items()
+            for path in paths
+            if (c := plan_conflict(own, {v: path}, too_close, self._stop_stages)) is not None
+        ]
+        return min(found, key=lambda c: c[2], default=None)
 
     def _packet(self, k: int, own: VehicleState, plan: np.ndarray, health: Health) -> PeerPacket:
         return PeerPacket(

@@ -214,8 +214,8 @@ def test_a_neighbour_may_have_started_its_hold_a_tick_ago(tmp_path: Path) -> Non
     agent = _agent(tmp_path)
     q = np.array([-4.5, 2.5, 4.0, 0.0])
     u0 = np.array([1.0, 0.0, 0.0, 0.0])  # one step east at 1 m/s, then (on hearing) braking
-    now = (np.array([-3.0, 3.5, 4.0, 0.0]), np.array([0.0, 1.0, 0.0]), 0.0)
-    tick_ago = (np.array([-3.0, 2.5, 4.0, 0.0]), np.array([0.0, 1.0, 0.0]), 1.0)
+    now = agent._braking(np.array([-3.0, 3.5, 4.0]), np.array([0.0, 1.0, 0.0]), 0.0)
+    tick_ago = agent._braking(np.array([-3.0, 2.5, 4.0]), np.array([0.0, 1.0, 0.0]), 1.0)
     assert agent._stop_conflict(q, u0, {3: [now]}, 0.9) is None
     v, h, sep = agent._stop_conflict(q, u0, {3: [now, tick_ago]}, 0.9)
     assert v == 3 and sep < 0.6, (h, sep)

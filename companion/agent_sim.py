@@ -23,6 +23,7 @@ from .scenario import Scenario
 from .state import PeerPacket, VehicleState
 
 TAKEOFF_M = 1.5  # the launcher takes a vehicle whose start is on the ground up to this height
+JOIN_ALT_M = 0.6  # where a staggered join takes over a ground start: just above the geofence floor
 GUIDED = 4  # ArduCopter's GUIDED custom_mode, as a VehicleState carries it
 
 
@@ -40,6 +41,7 @@ class AgentRun:
     min_separation_m: float  # over every substep of the flight window and before it
     holds: int  # hold decisions in the flight window
     delivered: float  # share of packets that arrived
+    joins: np.ndarray  # (N,) the step each vehicle joined at (negative: before V0's start)
 
     def converged(self, window: int = 20) -> bool:
         """The netns tests' criterion: the last `window` steps' mean error within half the first's
@@ -62,11 +64,17 @@ def simulate_agents(
     loss: float,
     seed: int,
     pre_ticks: int = 15,
+    join_spread_ticks: int = 0,
     vehicle: VehicleModel = VehicleModel(),
     failsafe: dict | None = None,
 ) -> AgentRun:
-    """Fly `scenario` with one agent per vehicle from its start (ground starts at TAKEOFF_M):
-    `pre_ticks` before V0 starts, as the launcher's fleet gathers, then the K steps."""
+    """Fly `scenario` with one agent per vehicle from its start: `pre_ticks` before V0 starts,
+    as the launcher's fleet gathers, then the K steps. With join_spread_ticks = 0 every vehicle
+    starts flying at once, ground starts at TAKEOFF_M. Otherwise each joins at a tick drawn
+    from the first join_spread_ticks + 1 of the gathering, a ground start just above the
+    geofence floor (JOIN_ALT_M), as in the SITL fleet, whose companions take over right after
+    liftoff and whose takeoffs retry over a lossy link; until then it stands on the ground
+    and its agent idles."""
     if not 0.0 <= loss < 1.0:
         raise ValueError(f"loss {loss}: a share in [0, 1)")
     rng = np.random.default_rng(seed)
@@ -74,7 +82,12 @@ def simulate_agents(
     n, ts, steps = len(ids), scenario.controller.ts, scenario.model.steps
     agents = {v: _agent(scenario, v, failsafe) for v in ids}
     start = scenario.start_q()
-    pos = np.array([[start[v][0], start[v][1], max(start[v][2], TAKEOFF_M)] for v in ids])
+    lift = JOIN_ALT_M if join_spread_ticks else TAKEOFF_M
+    pos = np.array([[start[v][0], start[v][1], start[v][2] if join_spread_ticks else max(start[v][2], lift)]
+                    for v in ids])  # fmt: skip
+    joins = (
+        rng.integers(-pre_ticks, -pre_ticks + join_spread_ticks + 1, n) if join_spread_ticks else np.full(n, -pre_ticks)
+    )
     psi = np.array([start[v][3] for v in ids], dtype=float)
     vel = np.zeros((n, 3))
     inbox: list[dict[int, PeerPacket]] = [{} for _ in ids]  # receiver index -> sender -> last packet
@@ -88,7 +101,10 @@ def simulate_agents(
         commands: list[tuple[np.ndarray, float] | None] = []
         packets: list[PeerPacket] = []
         for i, v in enumerate(ids):
-            own = VehicleState(k * ts, np.array([*pos[i], psi[i]]), vel[i].copy(), True, GUIDED, True, True)
+            if j == joins[i]:
+                pos[i, 2] = max(pos[i, 2], lift)
+            up = bool(j >= joins[i])
+            own = VehicleState(k * ts, np.array([*pos[i], psi[i]]), vel[i].copy(), True, GUIDED, up, up)
             peers = {o: PeerView(p, (k - p.tick) * ts) for o, p in inbox[i].items()}
             d = agents[v].tick(k, own, peers, link_alive=True)
             if j >= 0:
@@ -126,4 +142,4 @@ def simulate_agents(
             pos[grounded, 2], vel[grounded, 2] = 0.0, np.maximum(vel[grounded, 2], 0.0)
             gaps = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
             min_sep = min(min_sep, float(gaps[np.triu_indices(n, 1)].min()))
-    return AgentRun(errors, q_log, min_sep, holds, arrived / sent if sent else 1.0)
+    return AgentRun(errors, q_log, min_sep, holds, arrived / sent if sent else 1.0, joins)

@@ -40,6 +40,22 @@ def test_at_30_percent_loss_every_draw_converges_and_keeps_apart(paper) -> None:
     assert min(seps) >= paper.controller.safe_distance, seps
 
 
+def test_staggered_joins_from_just_above_the_ground(paper) -> None:
+    """As in the SITL fleet: each companion takes over right after its vehicle's liftoff, at its
+    own tick. Each vehicle joins within the spread, and the fleet still keeps apart in every
+    draw; it settles in most, not all (the open part of issue 5: a follower metres off its slot
+    closes part of the error by turning, the offsets being read in its own frame, and along a
+    long lever its heading runs away; 27 of 30 draws settled when this was written)."""
+    runs = [simulate_agents(paper, loss=0.3, seed=s, join_spread_ticks=10) for s in range(10)]
+    for r in runs:
+        assert np.all((r.joins >= -15) & (r.joins <= -5)), r.joins
+    assert len({tuple(r.joins) for r in runs}) > 1  # drawn per run
+    seps = [round(r.min_separation_m, 3) for r in runs]
+    assert min(seps) >= paper.controller.safe_distance, seps
+    settled = sum(r.converged() for r in runs)
+    assert settled >= 8, [round(float(r.errors[-20:].mean()), 2) for r in runs]
+
+
 def test_a_loss_outside_zero_to_one_is_refused(paper) -> None:
     with pytest.raises(ValueError, match="loss 1.0"):
         simulate_agents(paper, loss=1.0, seed=0)

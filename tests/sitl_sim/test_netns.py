@@ -177,7 +177,7 @@ def test_paper_scenario_across_namespaces_at_30_percent_loss_keeps_apart(flight3
 
 
 @pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss 11 of 13 flights on 2026-12-17 converged after the linear radii "
+    reason="issue 5, open: at 30 % loss 13 of 15 flights on 2026-12-17 converged after the linear radii "
     "and the 5-tick leader grace (last-20 means 0.04-0.33 m); one failure was a vehicle held near the "
     "ground (the geofence floor now climbs); in the other V5's heading was 1.3 rad off "
     "its leader's by step 20 of the crossing start and 2.4 by step 60: the follower-frame offsets (12) "

@@ -12,7 +12,7 @@ import contextlib
 import logging
 import math
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -67,6 +67,7 @@ class CompanionService:
         self._command: _Command | None = None
         self._log_path = cfg.model.log.dir / (log_name or f"vehicle{cfg.vehicle_id}.jsonl")
         self.last_decision: Decision | None = None
+        self.ground_counters: Counter[str] | None = None  # the MQTT ground link's, for the flight log
         self._history: dict[int, deque] = {}
         self.healthy = asyncio.Event()  # set while the control loop keeps its ticks (systemd watchdog)
 
@@ -104,7 +105,9 @@ class CompanionService:
                         if m.ground is not None:  # the MQTT ground link: never raises, never blocks a tick
                             from .ground_link import GroundLink
 
-                            tg.create_task(GroundLink(self, link, peers, table).run(), name="ground")
+                            ground = GroundLink(self, link, peers, table)
+                            self.ground_counters = ground.counters
+                            tg.create_task(ground.run(), name="ground")
                         tg.create_task(notify_systemd(self), name="systemd-notify")  # READY, WATCHDOG (healthy)
                         tg.create_task(self._stop_on(stop), name="stop")
                 except* _Stop:
@@ -215,6 +218,8 @@ class CompanionService:
         if k % max(1, round(1.0 / ts)) == 0:  # counters about once a second
             record["counters"] = {"peers": dict(peers.counters), "table": dict(table.counters),
                                   "link": dict(link.counters), "service": self._stats_dict()}  # fmt: skip
+            if self.ground_counters is not None:  # formations taken, cancelled and refused, on record
+                record["counters"]["ground"] = dict(self.ground_counters)
         flight_log.write(record)
         # Healthy (systemd watchdog, systemd_notify.py): a tick on the autopilot's time, its clock heard within
         # max(2 Ts, link_timeout_s). A clock only extrapolating (autopilot frozen or silent) ticks on a guess.

@@ -611,6 +611,8 @@ def test_push_changes_the_formation_at_one_tick(ground: GroundFleet):
     f.wait_settled(ground.ids, 0.3, 5, 90.0)
     sts = ground.latest_statuses()
     assert all(sts[v].formation_version == version and sts[v].pending == () for v in ground.ids), sts
+    for vid in ground.ids:  # the flight log keeps the ground link's counters
+        assert counters_of(f.records(vid))[-1]["counters"]["ground"]["formation_accepted"] >= 1
 
 
 # ----------------------------------------------------------------------------- 3. last will, catch-up

@@ -70,13 +70,6 @@ def align(packet: PeerPacket, k: int, p: int) -> Broadcast | None:
     return Broadcast(q, held[late : late + p])
 
 
-def _velocity_enu(bc: Broadcast, ts: float) -> np.ndarray:
-    """A neighbour's horizontal velocity now, from the first input of the plan it broadcast."""
-    u, psi = bc.plan[0], bc.q[3]
-    c, s = math.cos(psi), math.sin(psi)
-    return np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]]) / ts
-
-
 def body_input(vel_enu: np.ndarray, psi: float, ts: float) -> np.ndarray:
     """A measured velocity as the law's normalised body input (yaw rate unknown: 0)."""
     c, s = math.cos(psi), math.sin(psi)
@@ -229,7 +222,8 @@ class FormationAgent:
             if bc is None:
                 continue
             q_now = step(bc.q, bc.plan[0])  # where it is now: its k-1 broadcast moved by its input then
-            closing = closing_speed(own.q, own.vel_enu, q_now, _velocity_enu(bc, self.ts))
+            vel = step_velocity(bc.q, bc.plan[0], self.ts)  # its velocity now: the input it applied at k-1
+            closing = closing_speed(own.q, own.vel_enu, q_now, vel)
             r0 = right_of_way_radius(self.me, v, self.base_radius)
             r0 += tracking_margin(closing, fs.tracking_margin_m, fs.tracking_lag_s)
             radius = neighbour_radius(r0, pv.age_s, self.ts, fs.neighbour_margin_mps, self._accel_xy)
@@ -240,7 +234,7 @@ class FormationAgent:
                 paths[v] = path_from(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]])[: fs.conflict_stages])
                 if fs.conflict_if_stopped:
                     # a hold may start now; with data two ticks old, it may have started a tick ago
-                    stops[v] = [self._braking(q_now, step_velocity(bc.q, bc.plan[0], self.ts), 0.0)]
+                    stops[v] = [self._braking(q_now, vel, 0.0)]
                     if pv.packet.tick <= k - 2:
                         pk = pv.packet
                         stops[v].append(self._braking(bc.q, step_velocity(pk.q, pk.plan[0], self.ts), self.ts))

@@ -19,6 +19,7 @@ import numpy as np
 
 from .agent import FormationAgent, PeerView
 from .config import VehicleConfig, VehicleConfigModel
+from .geometry import step_velocity
 from .scenario import Scenario
 from .state import PeerPacket, VehicleState
 
@@ -116,10 +117,8 @@ def simulate_agents(
             sp = d.setpoint
             if sp is None:
                 commands.append(None)
-            else:
-                c, s = math.cos(psi[i]), math.sin(psi[i])
-                commands.append((np.array([c * sp.forward - s * sp.left, s * sp.forward + c * sp.left, sp.up]),
-                                 sp.yaw_rate))  # fmt: skip
+            else:  # the body-frame setpoint as an earth-frame velocity, by the model's own rotation
+                commands.append((step_velocity(own.q, sp.as_array() * ts, ts), sp.yaw_rate))
         for i, packet in enumerate(packets):  # after every tick: none hears this tick's packets in it
             for r in range(n):
                 if r != i:

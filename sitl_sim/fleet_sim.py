@@ -30,6 +30,11 @@ PHYSICS_HZ = 200
 CONTROL_HZ = 100  # the cascaded controller (rate loop and mixer included); motors hold between updates
 AUTOPILOT_HZ = 50
 TELEMETRY_HZ = 50
+# How far behind the wall schedule the loop may fall and still catch up by running chunks
+# back to back. Catching up runs the clock faster than S for a while, so this bounds how far
+# ahead of S x wall any window of simulated time can get; further behind, the loop takes the
+# loss (re-anchors), as a vehicle's clock that cannot keep up must.
+MAX_CATCH_UP_WALL_S = 0.05
 
 
 def compile_kernels() -> None:
@@ -263,7 +268,7 @@ class FleetSim:
             on_tick(self.t)
             if self.speedup > 0:
                 lag = wall0 + (self.t - t0) / self.speedup - time.monotonic()
-                if lag < -0.25:  # far behind: re-anchor rather than sprint to catch up
+                if lag < -MAX_CATCH_UP_WALL_S:
                     self.stats["late_chunks"] += 1
                     wall0, t0 = time.monotonic(), self.t
                 await asyncio.sleep(max(lag, 0.0))

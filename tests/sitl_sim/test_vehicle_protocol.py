@@ -8,6 +8,7 @@ time (time_boot_ms of the messages), and against the wall clock through the spee
 from __future__ import annotations
 
 import random
+import signal
 import socket
 import subprocess
 import time
@@ -90,6 +91,31 @@ def test_heartbeat_identity_and_1hz_in_sim_time(sitl: VehicleFactory, mav: MavFa
         assert hb.get_msgbuf()[0] == mavlink2.PROTOCOL_MARKER_V2, "not a MAVLink 2 frame"
     # 8 intervals of 1 s simulated, paced by speed-up 4 (2 s of wall time when the machine keeps up)
     assert_paced(8.0, wall, 4.0, "8 heartbeat intervals")
+
+
+def test_clock_after_a_stall_does_not_sprint_past_the_speedup(sitl: VehicleFactory, mav: MavFactory) -> None:
+    """A SITL process descheduled for a while (SIGSTOP: what a loaded machine does to it) takes
+    the lost time as lost: its clock does not run chunks back to back to catch up, which would
+    run simulated time ahead of S x wall for the companions' clock estimates."""
+    speedup, stall_s, window_s = 4.0, 0.15, 1.0
+    vehicle = sitl(speedup=speedup, params=NO_WARMUP)
+    client = mav(vehicle)
+    client.set_message_interval(M.MAVLINK_MSG_ID_SYSTEM_TIME, 20)
+    client.wait_for(lambda: len(client.since(0, "SYSTEM_TIME")) >= 10, 5.0, "10 SYSTEM_TIME")
+    vehicle.proc.send_signal(signal.SIGSTOP)
+    try:
+        resume = time.monotonic() + stall_s
+        client.wait_for(lambda: time.monotonic() > resume, 1e9, "the stall", wall_timeout=stall_s + 1.0)
+    finally:
+        vehicle.proc.send_signal(signal.SIGCONT)
+    mark = client.mark()
+    end = time.monotonic() + window_s
+    client.wait_for(lambda: time.monotonic() > end, 1e9, "a window after the stall", wall_timeout=window_s + 1.0)
+    after = client.since(mark, "SYSTEM_TIME")
+    assert len(after) >= 20, f"{len(after)} SYSTEM_TIME after the stall"
+    # catching up the whole stall would add speedup x stall_s = 0.6 s of sim time to this 1 s window
+    sim_s = (after[-1].time_boot_ms - after[0].time_boot_ms) / 1000.0
+    assert_paced(sim_s, after[-1]._wall - after[0]._wall, speedup, "the clock after a 0.15 s stall")
 
 
 def test_streams_off_by_default_then_set_message_interval_in_sim_time(sitl: VehicleFactory, mav: MavFactory) -> None:

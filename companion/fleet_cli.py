@@ -32,7 +32,7 @@ update went out and before every vehicle confirmed, push publishes the cancel ov
 connection (and says so loudly if it cannot).
 
 The remaining race: the cancel is a message like any other. A vehicle that confirmed and
-then receives the cancel less than MIN_LEAD_TICKS (ground_link) before the apply tick, or
+then receives the cancel less than MIN_LEAD_TICKS (ground_messages) before the apply tick, or
 after it (a broker or link delay, a frozen companion), flies the new version while the others
 drop it. It refuses the cancel and says so in its status; push waits CANCEL_CHECK_S for the
 statuses after a cancel and names such vehicles ("applied before the cancel"): push a
@@ -55,9 +55,9 @@ from pathlib import Path
 
 import click
 
+from .ground_messages import ABORT_MARGIN_TICKS, PUSH_MIN_LEAD_TICKS
+
 COLLECT_S = 6.0  # how long push and command wait for fresh statuses (a status_hz of 0.2 sends every 5 s)
-ABORT_MARGIN_TICKS = 2
-MIN_LEAD_TICKS = 5  # ABORT_MARGIN_TICKS + ground_link.MIN_LEAD_TICKS + 1: a tick to confirm in
 CONFIRM_WALL_CAP_S = 120.0  # also stop waiting after this much wall time, whatever the ticks say
 CANCEL_CHECK_S = 3.0
 COMMAND_CONFIRM_S = 5.0
@@ -293,9 +293,9 @@ async def push_formation(
     ts = fleet.model.ts_s
     ftopic = formation_topic(prefix, fleet_id)
     lead = math.ceil(lead_s / ts)
-    if lead < MIN_LEAD_TICKS:
-        raise GroundCliError(f"--lead-s {lead_s:g}: {lead} ticks of {ts:g} s, at least {MIN_LEAD_TICKS} are needed "
-                             "(time to confirm, and to cancel before the tick)")  # fmt: skip
+    if lead < PUSH_MIN_LEAD_TICKS:
+        raise GroundCliError(f"--lead-s {lead_s:g}: {lead} ticks of {ts:g} s, at least {PUSH_MIN_LEAD_TICKS} are "
+                             "needed (time to confirm, and to cancel before the tick)")  # fmt: skip
     view = FleetView(fleet_id, key, set(fleet.vehicles))
     armed: list[bytes] = []  # the cancel to send if push is cut short once its update is out
     try:

@@ -25,6 +25,10 @@ takes the session over), clean session, keepalive KEEPALIVE_S.
     computed right now in the solver thread): adopted with catch_up only while the companion
     is not commanding (a companion that (re)starts adopts what the fleet already flies);
     refused while it commands (it would switch at another tick than the fleet did);
+  * while commanding, an apply tick less than CONFIRM_LEAD_TICKS ahead is refused too: push
+    has decided by then without this vehicle's confirmation, so it cancels the version, and
+    an update and its cancel held up together (a stalled link) would otherwise race a tick
+    boundary, the cancel then coming too late to be taken;
   * otherwise agent.schedule_formation decides (same vehicles and tree, spacing, a version
     and a tick above the last): a FormationError is the refusal's reason.
   * a cancel (formation_cancel) first adopts its `in_effect` update like any other (usually a
@@ -65,6 +69,8 @@ import aiomqtt
 
 from .formation import FormationError
 from .ground_messages import (
+    CONFIRM_LEAD_TICKS,
+    MIN_LEAD_TICKS,
     Command,
     CommandKind,
     FormationCancel,
@@ -98,7 +104,6 @@ CONNECT_TIMEOUT_S = 10.0
 PUBLISH_TIMEOUT_S = 5.0
 STOP_PUBLISH_S = 1.0
 MIN_STATUS_GAP_S = 0.1  # event-driven statuses are not sent closer than this
-MIN_LEAD_TICKS = 2
 COMMAND_WINDOW_S = 30.0
 ARDUPILOT_LAND = 9
 
@@ -283,13 +288,19 @@ class GroundLink:
             return
         now = self._tick()
         catch_up = False
-        if now is not None and update.apply_tick < now + MIN_LEAD_TICKS:
+        if now is not None and update.apply_tick < now + CONFIRM_LEAD_TICKS:
             if self._commanding():
-                when = "has passed" if update.apply_tick <= now else "is too close"
+                if update.apply_tick <= now:
+                    when = "has passed"
+                elif update.apply_tick < now + MIN_LEAD_TICKS:
+                    when = "is too close"
+                else:
+                    when = "comes too late to confirm before the ground station decides"
                 self._refuse("formation", f"apply tick {update.apply_tick} {when} (now at tick {now}) while this "
                                           "vehicle commands: not adopted", version)  # fmt: skip
                 return
-            catch_up = True
+            if update.apply_tick < now + MIN_LEAD_TICKS:
+                catch_up = True
         try:
             self.agent.schedule_formation(update.apply_tick, version, update.build(), catch_up=catch_up)
         except FormationError as exc:

@@ -82,6 +82,17 @@ SIG_HEX_LEN = 64
 MAX_INT = 2**53  # JSON integers every parser reads exactly
 DECODE_REASONS = ("json", "version", "signature", "type", "fleet", "field")
 
+# The push's timing, shared by both ends. A companion's next tick may be in its solver thread
+# already, so a change (or a cancel) that applies less than MIN_LEAD_TICKS ahead of its last
+# tick can no longer be made at that tick. `formation push` decides "taken by all" or cancel
+# at apply_tick - ABORT_MARGIN_TICKS; an update a commanding companion first hears closer to
+# its tick than CONFIRM_LEAD_TICKS could not have been confirmed by then, so it is (or is
+# about to be) cancelled, and its cancel may come too late to be taken: it is refused.
+MIN_LEAD_TICKS = 2
+ABORT_MARGIN_TICKS = 2
+CONFIRM_LEAD_TICKS = ABORT_MARGIN_TICKS + MIN_LEAD_TICKS
+PUSH_MIN_LEAD_TICKS = CONFIRM_LEAD_TICKS + 1  # a tick to confirm in
+
 STATUS, FORMATION, FORMATION_CANCEL, COMMAND = "status", "formation", "formation_cancel", "command"
 
 

@@ -240,6 +240,12 @@ def test_link_formation_rules(tmp_path):
     for tick in (1000, 1001, 990):
         gl.on_message(gl.formation_topic, _update_bytes(gl, 5, tick, moved))
         assert gl.last_refusal.version == 5 and "while this vehicle commands" in gl.last_refusal.reason
+    # heard too late for push to have its confirmation before deciding: refused, or its cancel,
+    # held up with it, could come a tick too late to be taken
+    for tick in (1002, 1003):
+        gl.on_message(gl.formation_topic, _update_bytes(gl, 5, tick, moved))
+        assert gl.last_refusal.version == 5 and "too late to confirm" in gl.last_refusal.reason
+        assert [(p.version, p.apply_tick) for p in gl.status().pending] == [(1, 1010)]
     # spacing, tree, signature: the agent's and the decoder's reasons
     close = _slots(data, v3={"right": 0.2})
     gl.on_message(gl.formation_topic, _update_bytes(gl, 2, 1020, close))

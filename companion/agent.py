@@ -31,6 +31,7 @@ from .safety import (
 from .state import Health, PeerPacket, VehicleState
 
 FLOOR_CLIMB_MPS = 0.5  # how fast a vehicle under the geofence floor climbs back to it
+MAX_STOP_STARTS = 4  # hold starts the stop check tries per neighbour (its data ages ticks: spread over them)
 
 
 @dataclass(frozen=True)
@@ -232,12 +233,8 @@ class FormationAgent:
             if pv.age_s <= 2 * self.ts:  # older data is a guess: the grown radius covers it
                 # plan[1:] from now on, its last input held; only the stages the check looks at
                 paths[v] = path_from(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]])[: fs.conflict_stages])
-                if fs.conflict_if_stopped:
-                    # a hold may start now; with data two ticks old, it may have started a tick ago
-                    stops[v] = [self._braking(q_now, vel, 0.0)]
-                    if pv.packet.tick <= k - 2:
-                        pk = pv.packet
-                        stops[v].append(self._braking(bc.q, step_velocity(pk.q, pk.plan[0], self.ts), self.ts))
+            if fs.conflict_if_stopped:
+                stops[v] = self._stops(pv.packet, k)
         deadline = fs.solver_deadline_fraction * self.ts
         result = self.controller.solve(own.q, self._mem.u_applied, leader_bc, neighbours, deadline_s=deadline)
         sp, cut = clamp(Setpoint.from_input(result.u0, self.ts), self.cfg.model.limits)
@@ -269,6 +266,20 @@ class FormationAgent:
         fs = self.cfg.model.failsafe
         times = since_s + self.ts * np.arange(self._stop_stages + 1)
         return braking_path(p0, v0, fs.brake_decel_mps2, fs.brake_delay_s, times)
+
+    def _stops(self, packet: PeerPacket, k: int) -> list[np.ndarray]:
+        """The braking paths of a neighbour whose last packet is `packet`, for a hold that began
+        at any tick since: now (nothing newer came), a tick ago, ... up to the tick after the
+        packet (at most MAX_STOP_STARTS of them, spread over that span), each from where its plan
+        had it then. Stale data is where a hold is missed: at 30 % loss a follower flew at
+        2.4 m/s into a vehicle that had begun to hold two ticks before its last news (0.28 m)."""
+        late = k - packet.tick
+        backs = sorted({round(b) for b in np.linspace(0, late - 1, min(late, MAX_STOP_STARTS))})
+        out = []
+        for back in backs:
+            bc = align(packet, k - back, self.p)  # as if sent the tick before the hold began
+            out.append(self._braking(step(bc.q, bc.plan[0]), step_velocity(bc.q, bc.plan[0], self.ts), back * self.ts))
+        return out
 
     def _stop_conflict(self, q: np.ndarray, u0: np.ndarray, stops: dict[int, list[np.ndarray]], too_close: float):
         """plan_conflict against neighbours braking to a stop (`stops`: their paths from

@@ -66,6 +66,7 @@ def simulate_agents(
     seed: int,
     pre_ticks: int = 15,
     join_spread_ticks: int = 0,
+    copies: int = 1,
     vehicle: VehicleModel = VehicleModel(),
     failsafe: dict | None = None,
 ) -> AgentRun:
@@ -75,7 +76,8 @@ def simulate_agents(
     from the first join_spread_ticks + 1 of the gathering, a ground start just above the
     geofence floor (JOIN_ALT_M), as in the SITL fleet, whose companions take over right after
     liftoff and whose takeoffs retry over a lossy link; until then it stands on the ground
-    and its agent idles."""
+    and its agent idles. `loss` is per datagram, each packet sent `copies` times (peers.copies):
+    a tick's packet is lost to a receiver when every copy is."""
     if not 0.0 <= loss < 1.0:
         raise ValueError(f"loss {loss}: a share in [0, 1)")
     rng = np.random.default_rng(seed)
@@ -123,7 +125,7 @@ def simulate_agents(
             for r in range(n):
                 if r != i:
                     sent += 1
-                    if rng.random() >= loss:
+                    if rng.random() >= loss**copies:
                         arrived += 1
                         inbox[r][packet.vehicle_id] = packet
         for _ in range(vehicle.substeps):

@@ -52,6 +52,18 @@ class PeersConfig(_Strict):
     port: Annotated[int, Field(ge=1024, le=65535)] = 14770
     interface: str = "127.0.0.1"  # multicast goes out of this interface only, TTL 1
     key_file: Path
+    # Each tick's packet goes out `copies` times, `copy_spacing` of Ts apart: multicast has no
+    # retransmission, and a datagram lost independently with probability l leaves a tick's news
+    # lost with l^copies (30 % -> 9 % with 2). Bandwidth grows with it: 2 x N x packet size / Ts.
+    copies: Annotated[int, Field(ge=1, le=4)] = 2
+    copy_spacing: Annotated[float, Field(gt=0, le=0.5)] = 0.25
+
+    @model_validator(mode="after")
+    def _copies_within_tick(self):
+        if (self.copies - 1) * self.copy_spacing > 0.75:
+            raise ValueError(f"copies {self.copies} at copy_spacing {self.copy_spacing} of Ts: the last copy would "
+                             "leave after 3/4 of the tick, too late for the next one")  # fmt: skip
+        return self
 
     @field_validator("group")
     @classmethod

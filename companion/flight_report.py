@@ -25,7 +25,8 @@ from .report import _atomic_write, count_bound_violations, write_report
 from .scenario import Scenario, load_scenario
 from .simulate import Trace, formation_vectors, make_trace
 
-PEER_NOT_REJECTS = {"sent", "received", "send_errors", "send_backlog", "queue_full", "accepted", "self"}
+PEER_NOT_REJECTS = {"sent", "copies_sent", "received", "send_errors", "send_backlog", "queue_full", "accepted",
+                    "self", "duplicate"}  # fmt: skip
 
 
 class FlightReportError(ValueError):
@@ -155,7 +156,10 @@ def link_stats(counters_rec: dict | None) -> dict:
         "mavlink_reconnects": link.get("link.disconnects", 0),
         "commands_timed_out": link.get("cmd.timeout", 0),
         "peer_sent": peers.get("sent", 0),
+        "peer_datagrams_sent": peers.get("sent", 0) + peers.get("copies_sent", 0),
         "peer_received": peers.get("received", 0),
+        # datagrams from the others: what came in less our own, looped back (every copy of them)
+        "peer_datagrams_received": peers.get("received", 0) - table.get("self", 0),
         "peer_accepted": table.get("accepted", 0),
         "peer_rejected": rejected,
         "peer_own_loopback": table.get("self", 0),  # our own multicast packets coming back: not rejects
@@ -227,10 +231,14 @@ def build_report(
                 "sitl_cpu_s": cpu.get("sitl"),
             }
     sent = {v: (s or {}).get("peer_sent", 0) for v, s in extra["link"].items()}
+    datagrams = {v: (s or {}).get("peer_datagrams_sent", 0) for v, s in extra["link"].items()}
     for v, s in extra["link"].items():
         expected = sum(n for o, n in sent.items() if o != v)
         if s and expected:
-            s["peer_delivery"] = s["peer_accepted"] / expected  # of what the others sent, what we took
+            s["peer_delivery"] = s["peer_accepted"] / expected  # of the others' ticks, the ones we heard
+        expected = sum(n for o, n in datagrams.items() if o != v)
+        if s and expected:
+            s["peer_datagram_delivery"] = s["peer_datagrams_received"] / expected  # what the network let through
     metrics = write_report(trace, out_dir, figures=figures, extra=extra)
     _atomic_write(out_dir / "report.md", report_markdown(sc, metrics, run or {}).encode())
     return metrics
@@ -274,20 +282,21 @@ def report_markdown(sc: Scenario, m: dict, run: dict) -> str:
         "",
         "## Links (last counters record of each vehicle)",
         "",
-        "| vehicle | MAVLink rx | lost | tx | drops | peer sent | received | accepted | delivered | rejected "
-        "| deadline misses | skipped | fallbacks |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| vehicle | MAVLink rx | lost | tx | drops | peer packets sent (datagrams) | datagrams in | "
+        "datagrams through | packets accepted | ticks heard | rejected | deadline misses | skipped | fallbacks |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v, s in m["link"].items():
         if not s:
-            lines.append(f"| {v} |" + " - |" * 12)
+            lines.append(f"| {v} |" + " - |" * 13)
             continue
         rej = ", ".join(f"{k} {n}" for k, n in sorted(s["peer_rejected"].items())) or "0"
-        delivered = s.get("peer_delivery")
+        delivered, through = s.get("peer_delivery"), s.get("peer_datagram_delivery")
         lines.append(
             f"| {v} | {s['mavlink_rx']} | {s.get('mavlink_lost', 0)} | {s['mavlink_tx']} | {s['mavlink_drops']} | "
-            f"{s['peer_sent']} | "
-            f"{s['peer_received']} | {s['peer_accepted']} | {_f(delivered and 100 * delivered, '.1f')} % | {rej} "
+            f"{s['peer_sent']} ({s['peer_datagrams_sent']}) | "
+            f"{s['peer_datagrams_received']} | {_f(through and 100 * through, '.1f')} % | "
+            f"{s['peer_accepted']} | {_f(delivered and 100 * delivered, '.1f')} % | {rej} "
             f"| {s['deadline_misses']} | {s['skipped_ticks']} | {s['fallbacks']} |"
         )
     lines += [

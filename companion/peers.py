@@ -106,7 +106,7 @@ DEFAULT_PORT = 14770
 DEFAULT_INTERFACE = "127.0.0.1"
 
 DECODE_REASONS = ("short", "magic", "version", "horizon", "length", "auth", "fleet", "nonfinite", "range")
-TABLE_REASONS = ("self", "unknown_vehicle", "no_clock", "future", "stale", "replay", "old")
+TABLE_REASONS = ("self", "unknown_vehicle", "no_clock", "future", "stale", "duplicate", "replay", "old")
 
 
 def packet_len(horizon: int) -> int:
@@ -232,8 +232,9 @@ class PeerTable:
     `accept` applies, in order: "self" (our own id, looped back), "unknown_vehicle" (not in the
     formation), "no_clock" (`set_own_tick` not called yet), "future" / "stale" (tick more than
     `max_skew_ticks` ahead of / behind ours, or sender_time_s more than `max_skew_s` ahead of /
-    behind ours), "replay" (the same tick as the last accepted from that peer), "old" (an older
-    tick, or a newer tick whose sender_time_s is not newer). The window bounds what a replayed
+    behind ours), "duplicate" (the last accepted packet again: one of the sender's copies, or a
+    replay of it), "replay" (the same tick as the last accepted from that peer, other contents),
+    "old" (an older tick, or a newer tick whose sender_time_s is not newer). The window bounds what a replayed
     recording can do after our restart, and what a peer with a broken clock can lock out.
     `counters` counts every reason and "accepted".
     """
@@ -282,7 +283,7 @@ class PeerTable:
         if last is not None:
             prev = last[0]
             if packet.tick == prev.tick:
-                return "replay"
+                return "duplicate" if packet.sender_time_s == prev.sender_time_s else "replay"
             if packet.tick < prev.tick or packet.sender_time_s <= prev.sender_time_s:
                 return "old"
         return "accepted"
@@ -351,8 +352,9 @@ class MulticastPeers:
             async for packet in peers: ...      # decoded, authenticated, accepted by `table`
 
     `counters`: "received" (datagrams), "queue_full" (the oldest dropped for a new one),
-    one of DECODE_REASONS per refused datagram, "sent", "send_errors", "send_backlog"
-    (dropped because the socket has not drained `max_send_backlog` bytes). The table counts
+    one of DECODE_REASONS per refused datagram, "sent" (packets), "copies_sent" (the repeats of
+    a packet, `send(copies=)`), "send_errors", "send_backlog" (dropped because the socket has
+    not drained `max_send_backlog` bytes). The table counts
     its own reasons and "accepted" in `table.counters`. Our own packets come back (loopback
     is on so companions on one host hear each other) and the table drops them as "self".
     """
@@ -391,6 +393,7 @@ class MulticastPeers:
         self._queue: asyncio.Queue | None = None
         self._transport: asyncio.DatagramTransport | None = None
         self._protocol: _Protocol | None = None
+        self._repeats: list[asyncio.TimerHandle] = []  # copies still to send: cancelled on close
 
     def _socket(self) -> socket.socket:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
@@ -446,6 +449,9 @@ class MulticastPeers:
         transport, self._transport = self._transport, None
         if transport is None:
             return
+        for handle in self._repeats:
+            handle.cancel()
+        self._repeats.clear()
         transport.close()
         queue = self._queue
         if queue.full():
@@ -456,16 +462,35 @@ class MulticastPeers:
     def is_open(self) -> bool:
         return self._transport is not None
 
-    def send(self, packet: PeerPacket) -> bool:
-        """Encode and send `packet` to the group; True if handed to the socket. Raises
-        PacketError for a packet that cannot be encoded (the caller's bug, not the network's)
-        and PeersError when closed; network errors are counted."""
+    def send(self, packet: PeerPacket, copies: int = 1, spacing_s: float = 0.0) -> bool:
+        """Encode and send `packet` to the group; True if handed to the socket. With copies > 1
+        the same datagram goes out again every `spacing_s` seconds (multicast has no
+        retransmission: on a link that drops datagrams independently a tick's news is lost only
+        when every copy is; receivers drop the repeats as "duplicate"). Raises PacketError for a
+        packet that cannot be encoded (the caller's bug, not the network's) and PeersError when
+        closed; network errors are counted."""
         if packet.fleet_id != self.fleet_id:
             raise PacketError("fleet", f"packet of fleet {packet.fleet_id} on fleet {self.fleet_id}")
+        if copies < 1 or spacing_s < 0 or not math.isfinite(spacing_s):
+            raise ValueError(f"copies {copies} must be at least 1 and spacing_s {spacing_s} a time >= 0")
         data = encode(packet, self._key)
-        transport = self._transport
-        if transport is None:
+        if self._transport is None:
             raise PeersError("send on a closed MulticastPeers")
+        if not self._send_datagram(data, "sent"):
+            return False
+        if copies > 1:
+            loop = asyncio.get_running_loop()
+            now = loop.time()
+            self._repeats = [h for h in self._repeats if h.when() > now]  # the ones still to come
+            self._repeats += [loop.call_later(i * spacing_s, self._repeat, data) for i in range(1, copies)]
+        return True
+
+    def _repeat(self, data: bytes) -> None:
+        if self._transport is not None:
+            self._send_datagram(data, "copies_sent")
+
+    def _send_datagram(self, data: bytes, counter: str) -> bool:
+        transport = self._transport
         if transport.get_write_buffer_size() > self.max_send_backlog:
             self.counters["send_backlog"] += 1
             return False
@@ -473,7 +498,7 @@ class MulticastPeers:
         transport.sendto(data, (self.group, self.port))
         if self.counters["send_errors"] != errors:
             return False
-        self.counters["sent"] += 1
+        self.counters[counter] += 1
         return True
 
     async def recv(self, timeout: float | None = None) -> PeerPacket:

@@ -203,7 +203,8 @@ class CompanionService:
                 self.stats.fallbacks += 1
                 log.warning("tick=%d fallback=%s reason=%s", k, decision.result.fallback, decision.result.reason)
         try:
-            peers.send(decision.packet)
+            pc = self.cfg.model.peers
+            peers.send(decision.packet, pc.copies, pc.copy_spacing * ts / max(link.clock.rate, 1e-3))
         except PacketError as exc:  # a packet this tick cannot encode is not sent; the loop goes on
             self.stats.unsendable += 1
             log.error("tick=%d own packet not sent: %s", k, exc)

@@ -16,6 +16,9 @@ peers:
   port: 14770
   interface: 127.0.0.1            # the interface multicast leaves by (TTL 1); the radio's address in flight
   key_file: fleet/fleet.key       # hex, >= 32 bytes: HMAC-SHA256 key of every peer packet
+  copies: 2                       # each tick's packet sent this often (multicast has no retransmission):
+                                  # 30 % datagram loss leaves 9 % of the ticks unheard; bandwidth x copies
+  copy_spacing: 0.25              # of Ts between the copies
 
 limits:                           # the hard layer after the solver: every setpoint clamped to these
   max_speed_mps: 3.0              # horizontal

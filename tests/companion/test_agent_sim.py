@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from companion.agent_sim import simulate_agents
+from companion.config import PeersConfig
 from companion.scenario import load_scenario
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -46,7 +47,9 @@ def test_staggered_joins_from_just_above_the_ground(paper) -> None:
     draw; it settles in most, not all (the open part of issue 5: a follower metres off its slot
     closes part of the error by turning, the offsets being read in its own frame, and along a
     long lever its heading runs away; 27 of 30 draws settled when this was written)."""
-    runs = [simulate_agents(paper, loss=0.3, seed=s, join_spread_ticks=10) for s in range(10)]
+    # seed 20: the draw where a follower flew into a vehicle holding since before its last news
+    # (0.28 m apart before the stop check tried every tick since that news)
+    runs = [simulate_agents(paper, loss=0.3, seed=s, join_spread_ticks=10) for s in [*range(10), 20]]
     for r in runs:
         assert np.all((r.joins >= -15) & (r.joins <= -5)), r.joins
     assert len({tuple(r.joins) for r in runs}) > 1  # drawn per run
@@ -54,6 +57,18 @@ def test_staggered_joins_from_just_above_the_ground(paper) -> None:
     assert min(seps) >= paper.controller.safe_distance, seps
     settled = sum(r.converged() for r in runs)
     assert settled >= 8, [round(float(r.errors[-20:].mean()), 2) for r in runs]
+
+
+def test_with_the_default_two_copies_30_percent_loss_settles_every_draw(paper) -> None:
+    """The product's transport (peers.copies = 2): a tick is lost with 0.3^2 = 9 %; with
+    staggered joins every one of ten draws settles, within 0.1 m over its last 20 steps."""
+    copies = PeersConfig.model_fields["copies"].default
+    runs = [simulate_agents(paper, loss=0.3, seed=s, join_spread_ticks=10, copies=copies) for s in range(10)]
+    delivered = np.array([r.delivered for r in runs])
+    assert np.all(np.abs(delivered - (1 - 0.3**copies)) < 0.02), delivered
+    last20 = [round(float(r.errors[-20:].mean()), 3) for r in runs]
+    assert all(r.converged() for r in runs) and max(last20) < 0.1, last20
+    assert min(r.min_separation_m for r in runs) >= paper.controller.safe_distance
 
 
 def test_a_loss_outside_zero_to_one_is_refused(paper) -> None:

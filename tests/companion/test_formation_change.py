@@ -230,6 +230,34 @@ def test_a_neighbour_may_have_started_its_hold_a_tick_ago(tmp_path: Path) -> Non
     assert np.all(held.packet.plan[-1] == 0.0) and held.setpoint == held.setpoint.zero()
 
 
+def test_with_older_data_every_tick_since_may_have_begun_a_hold(tmp_path: Path) -> None:
+    """V3's last packet is 4 ticks old, flying east at 1 m/s: its hold may have begun at any tick
+    since, each braking from where its plan had it then (a 30 % loss run: a follower at 2.4 m/s
+    into a vehicle that had held two ticks before its last news). Older data: at most
+    MAX_STOP_STARTS starts, spread over the span."""
+    from companion.agent import MAX_STOP_STARTS
+    from companion.state import PeerPacket
+
+    agent = _agent(tmp_path)
+    fs = agent.cfg.model.failsafe
+
+    def packet(tick: int) -> PeerPacket:
+        east = np.tile([1.0, 0.0, 0.0, 0.0], (3, 1))
+        return PeerPacket(agent.fleet.model.fleet_id, 3, tick, float(tick), np.array([0.0, 0.0, 4.0, 0.0]), east,
+                          1.0, 3, 4, Health.LINK_OK | Health.COMMANDING)  # fmt: skip
+
+    stop_run = fs.brake_delay_s + 1.0 / (2 * fs.brake_decel_mps2)  # how far 1 m/s coasts and brakes
+    paths = agent._stops(packet(7), 11)
+    # a hold from tick 11 - b began at x = 4 - b; now (b s later) it has stopped, but for b = 0
+    now = sorted(round(float(p[0][0]), 6) for p in paths)
+    assert now == pytest.approx([1 + stop_run, 2 + stop_run, 3 + stop_run, 4.0]), now
+    assert all(np.allclose(p[-1][:2], p[-2][:2]) for p in paths)  # each comes to rest
+    fresh = agent._stops(packet(10), 11)
+    assert len(fresh) == 1 and fresh[0][0][0] == pytest.approx(1.0)  # data of k-1: a hold from now only
+    old = agent._stops(packet(1), 11)
+    assert len(old) == MAX_STOP_STARTS
+
+
 def test_under_the_fence_floor_a_vehicle_climbs_back_instead_of_hovering(tmp_path: Path) -> None:
     """A companion whose first tick comes 0.3 m into its vehicle's takeoff: it does not fly the
     law down there, nor hold a few centimetres up: it climbs straight up, slowly, and says why."""

@@ -344,7 +344,7 @@ def test_table_replay_and_old():
     t = table()
     a = packet(vehicle_id=2, tick=9)
     assert t.accept(a, 0.0) == "accepted"
-    assert t.accept(a, 0.1) == "replay"
+    assert t.accept(a, 0.1) == "duplicate"  # a copy (peers.copies), or that packet replayed
     assert t.accept(packet(vehicle_id=2, tick=9, sender_time_s=5.0), 0.1) == "replay"  # same tick, later time
     assert t.accept(packet(vehicle_id=2, tick=8), 0.1) == "old"
     assert t.accept(packet(vehicle_id=2, tick=11, sender_time_s=0.5), 0.1) == "old"  # newer tick, time not newer
@@ -352,7 +352,7 @@ def test_table_replay_and_old():
     assert t.accept(packet(vehicle_id=2, tick=10), 0.2) == "accepted"
     assert t.last(2).tick == 10
     assert t.age(2, 0.5) == pytest.approx(0.3)  # the replays did not refresh it
-    assert t.counters == Counter(accepted=3, replay=2, old=2)
+    assert t.counters == Counter(accepted=3, duplicate=1, replay=1, old=2)
 
 
 def test_table_future_and_stale_window():
@@ -473,6 +473,32 @@ async def test_two_endpoints_in_one_process():
             assert peers.table.counters == Counter(accepted=20, self=20)  # our own, looped back
         assert a.table.age(2, asyncio.get_running_loop().time()) < 2.0  # the default clock is monotonic
         assert set(a.table.fresh(asyncio.get_running_loop().time(), 2.0)) == {2}
+
+
+@run_async
+async def test_copies_go_out_spaced_and_the_receiver_keeps_one():
+    """copies=3: the same datagram three times, spacing_s apart; the receiver accepts the first
+    and counts the others as "duplicate" (not rejections). Copies still due when the endpoint
+    closes are not sent."""
+    group, port = endpoint()
+    async with open_peers(1, group, port) as a, open_peers(2, group, port) as b:
+        with pytest.raises(ValueError, match="copies 0"):
+            b.send(packet(vehicle_id=2, tick=1), copies=0)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        assert b.send(packet(vehicle_id=2, tick=1), copies=3, spacing_s=0.05)
+        assert b.counters["sent"] == 1 and b.counters["copies_sent"] == 0  # the repeats are still to come
+        got = await a.recv(timeout=2.0)
+        assert got.tick == 1
+        await until(lambda: a.counters["received"] == 3)
+        assert loop.time() - t0 >= 0.1  # the third left two spacings after the first
+        with pytest.raises(PeersTimeout):  # the copies are read, and none is a packet of its own
+            await a.recv(timeout=0.05)
+        assert a.table.counters == Counter(accepted=1, duplicate=2)
+        assert b.counters["sent"] == 1 and b.counters["copies_sent"] == 2
+        assert b.send(packet(vehicle_id=2, tick=2), copies=2, spacing_s=30.0)
+        assert (await a.recv(timeout=2.0)).tick == 2
+    assert b.counters["copies_sent"] == 2, "a copy left after close"
 
 
 CHILD = textwrap.dedent(
@@ -606,7 +632,7 @@ async def test_fuzz_garbage_among_valid_packets():
                 except PacketError as exc:
                     expected_decode[exc.reason] += 1
                 else:
-                    expected_table["replay" if pkt.vehicle_id == 2 else "unknown_vehicle"] += 1
+                    expected_table["duplicate" if pkt.vehicle_id == 2 else "unknown_vehicle"] += 1
                 raw.sendto(data, (group, port))
                 sent_to_a += 1
                 if i % 25 == 24:  # let the receiver drain before the kernel buffer could fill
@@ -623,7 +649,7 @@ async def test_fuzz_garbage_among_valid_packets():
     assert Counter({r: a.counters[r] for r in DECODE_REASONS if a.counters[r]}) == expected_decode
     assert a.table.counters == expected_table
     assert set(expected_decode) >= {"short", "magic", "version", "length", "auth", "fleet"}
-    assert set(expected_table) == {"accepted", "replay", "unknown_vehicle"}
+    assert set(expected_table) == {"accepted", "duplicate", "unknown_vehicle"}
     assert set(a.table.counters) <= set(TABLE_REASONS) | {"accepted"}
 
 

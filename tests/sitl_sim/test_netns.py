@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 from launchkit import ours, sitl_sim
 
+from companion.config import PeersConfig
 from sitl_sim.netns import FleetNetwork, NetworkPlan, leftover, require_root, socket_in
 
 REPO = Path(__file__).resolve().parents[2]
@@ -143,10 +144,13 @@ def _check_common(m: dict, loss: float) -> None:
     # leader_grace_ticks brakes and holds (the safe choice), and braking is not the law's input.
     net = m["network"]
     assert abs(net["measured_loss"] - loss) < 0.05, net
+    copies = PeersConfig.model_fields["copies"].default  # what the launcher's companions send
     for v, s in m["link"].items():
-        # the loss shows where a user looks for it: packets the others sent that never arrived
-        assert s["peer_delivery"] < 1.0 - loss / 2, (v, s)
-        assert s["peer_delivery"] > 1.0 - 2 * loss, (v, s)
+        # the loss shows where a user looks for it: datagrams the others sent that never arrived
+        assert abs(s["peer_datagram_delivery"] - (1.0 - loss)) < loss / 3, (v, s)
+        # and the copies what it leaves of the ticks: each is lost only when all its copies are
+        # (within half that loss, and 2 points for the ticks around the starts and the landing)
+        assert abs(s["peer_delivery"] - (1.0 - loss**copies)) < loss**copies / 2 + 0.02, (v, s)
 
 
 @pytest.mark.timeout(900)
@@ -176,18 +180,11 @@ def test_paper_scenario_across_namespaces_at_30_percent_loss_keeps_apart(flight3
     _check_common(m30, 0.30)
 
 
-@pytest.mark.xfail(
-    reason="issue 5, open: at 30 % loss 13 of 15 flights on 2026-12-17 converged after the linear radii "
-    "and the 5-tick leader grace (last-20 means 0.04-0.33 m); one failure was a vehicle held near the "
-    "ground (the geofence floor now climbs); in the other V5's heading was 1.3 rad off "
-    "its leader's by step 20 of the crossing start and 2.4 by step 60: the follower-frame offsets (12) "
-    "let the law close a position error by turning, 8 m of lever, and the yaw-rate bounds take tens of "
-    "steps to undo it (last-20 mean 6.1 m)",
-    strict=False,
-)
 def test_paper_scenario_across_namespaces_at_30_percent_loss_converges(flight30) -> None:
     """The formation still converges: the last 20 steps within half the error of the first 20 and
-    within a metre (single ticks jump when packets are lost, so no last-tick bound)."""
+    within a metre (single ticks jump when packets are lost, so no last-tick bound). (Was xfail
+    until 2026-12-17: with one datagram per tick 2 of 17 flights did not settle, a follower's
+    heading running away in the crossing start; with peers.copies = 2 a tick is lost with 9 %.)"""
     _, out = flight30
     err = _errors(out)
     assert err[:20].max() > 2.0  # it did start off its slots

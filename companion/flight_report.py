@@ -301,8 +301,10 @@ def report_markdown(sc: Scenario, m: dict, run: dict) -> str:
         )
     lines += [
         "",
-        "Delivered: packets accepted from the others over the packets they sent (whole run). Lost: "
-        "MAVLink frames missing from the autopilot's sequence numbers.",
+        "Datagrams through: the others' datagrams that arrived over those they sent, every copy "
+        "(peers.copies), the network's own loss. Ticks heard: their packets accepted over the "
+        "packets they sent (whole run), what the copies leave of that loss. Lost: MAVLink frames "
+        "missing from the autopilot's sequence numbers.",
     ]
     ground = m.get("ground_links")
     if ground:

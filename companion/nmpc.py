@@ -60,6 +60,7 @@ class ControllerConfig:
     safe_distance: float = 0.75
     collision: CollisionForm = CollisionForm.SOFT
     heading_brake: bool = True  # nmpc_problem.build_nlp: price the heading a vehicle stops at
+    position_brake: float = 1.0  # and the displacement it stops at, at this share of rho (0: off)
     max_iterations: int = MAX_SQP_ITER  # SQP iterations per solve; fewer than converging takes: real-time iteration
 
     def base_radius(self) -> float:
@@ -181,7 +182,9 @@ class AgentController:
         self._u_max = config.limits.u_max(config.ts)
         self._du_max = config.limits.du_max(config.ts)
         brake = 0.5 / self._du_max[3] if config.heading_brake and self._du_max[3] > 0 else 0.0
-        buf[lay["weights"]] = np.append(config.weights.as_array(), brake)
+        du = self._du_max[:3]
+        brake_xyz = np.where(du > 0, 0.5 / np.maximum(du, 1e-12), 0.0)
+        buf[lay["weights"]] = np.concatenate([config.weights.as_array(), [brake], brake_xyz, [config.position_brake]])
         nb = shape.n_blocks
         self._starts = np.asarray(shape.block_starts)
         self._block_of = np.repeat(np.arange(nb), shape.blocks)

@@ -12,7 +12,9 @@ from enum import StrEnum
 
 import numpy as np
 
-N_WEIGHTS = 8  # rho_x, rho_y, rho_z, rho_psi, mu, sigma, lambda, heading brake (see build_nlp)
+# rho_x, rho_y, rho_z, rho_psi, mu, sigma, lambda, heading brake, position brake x, y, z and its weight
+# (see build_nlp)
+N_WEIGHTS = 12
 BRAKE_EPS = 1e-4  # rad per step: smooths |r| in the heading brake term
 SOFT_WEIGHT_QUAD = 1e5  # per m^2 of intrusion into a safety radius
 SOFT_WEIGHT_LIN = 1e4  # per m: an exact penalty, so a feasible plan keeps zero slack
@@ -184,10 +186,10 @@ def build_nlp(shape: ProblemShape):
     starts = set(shape.block_starts)
     u_prev_plan = ca.reshape(blk("u_prev_plan"), 4, p - 1) if p > 1 else None
     leader_path_inputs = ca.reshape(blk("u_leader_plan"), 4, p)
-    _, leader_path = predict(blk("q_leader_prev"), leader_path_inputs)
+    leader_now, leader_path = predict(blk("q_leader_prev"), leader_path_inputs)
     d_bar = blk("d_bar")
     w = blk("weights")
-    rho, mu, sigma, lam, brake = w[0:4], w[4], w[5], w[6], w[7]
+    rho, mu, sigma, lam, brake, brake_xyz, brake_weight = w[0:4], w[4], w[5], w[6], w[7], w[8:11], w[11]
 
     residuals = []
     own_path, q = [], q_self
@@ -222,6 +224,21 @@ def build_nlp(shape: ProblemShape):
     rate = leader_path_inputs[:, p - 1][3] - U[:, p - 1][3]
     e_stop = ca.atan2(ca.sin(e[3]), ca.cos(e[3])) + brake * rate * ca.sqrt(rate * rate + BRAKE_EPS**2)
     residuals.append(ca.sqrt(rho[3]) * ca.sin(np.pi * ca.tanh(e_stop / np.pi) / 2))
+    # The position brake (not in the paper), the same for the displacement: the last stage also
+    # prices, at `brake_weight` of rho, where it would stop if it began to brake there. The
+    # leader's relative position changes by r per step, the input by at most a per step, so it
+    # moves r|r|/(2a) further; `brake_xyz` = 1/(2a). From 2.5 m/s at 0.25 m/s^2 a vehicle needs
+    # 10 steps and 12.5 m to stop, which p = 3 cannot see: a follower far off its slot came in at
+    # full speed and orbited it, 15 m wide, in a 30 % loss SITL flight. r is read in the frame
+    # of the vehicle's heading now, not its planned one: a turn must not look like braking.
+    ql_prev = leader_path[p - 2] if p > 1 else leader_now
+    q_prev = own_path[p - 2] if p > 1 else q_self
+    rel = [(leader_path[p - 1][i] - q[i]) - (ql_prev[i] - q_prev[i]) for i in range(3)]
+    c0, s0 = ca.cos(q_self[3]), ca.sin(q_self[3])
+    r_xyz = ca.vertcat(c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1], rel[2])
+    e_stop_xyz = e[:3] + brake_xyz * r_xyz * ca.sqrt(r_xyz * r_xyz + BRAKE_EPS**2)
+    for i in range(3):
+        residuals.append(ca.sqrt(rho[i] * brake_weight) * e_stop_xyz[i])
     if shape.n_slack:
         residuals.append(np.sqrt(SOFT_WEIGHT_QUAD) * S)
     r = ca.vertcat(*residuals)

@@ -174,7 +174,7 @@ def test_a_plan_that_would_meet_a_neighbour_is_not_flown(service_agent) -> None:
 
 
 def test_a_plan_past_where_a_neighbour_is_now_is_not_flown(tmp_path: Path) -> None:
-    """Vehicle 2 flies east at 1 m/s; V3, 1 m ahead and 0.4 m to its left now, broadcast a plan
+    """Vehicle 2 flies east at 1 m/s, 4 m short of its slot; V3, 1 m ahead and 0.4 m to its left now, broadcast a plan
     north, away from vehicle 2's path. Should V3 start a hold now (it brakes at the autopilot's
     deceleration, and the others hear of it a tick later), vehicle 2's first step and its own
     braking after it pass about 0.8 m from where V3 stops: not flown
@@ -184,7 +184,7 @@ def test_a_plan_past_where_a_neighbour_is_now_is_not_flown(tmp_path: Path) -> No
 
     def tick(agent):
         k = 11
-        own = VehicleState(float(k), np.array([-4.5, 2.5, 4.0, 0.0]), np.array([1.0, 0.0, 0.0]), True, 4, True, True,
+        own = VehicleState(float(k), np.array([-6.5, 2.5, 4.0, 0.0]), np.array([1.0, 0.0, 0.0]), True, 4, True, True,
                            Autopilot.ARDUPILOT)  # fmt: skip
 
         def packet(v: int, q: list[float], plan_row: list[float]) -> PeerView:
@@ -193,7 +193,7 @@ def test_a_plan_past_where_a_neighbour_is_now_is_not_flown(tmp_path: Path) -> No
             return PeerView(pkt, 0.9)
 
         peers = {1: packet(1, [0.0, 0.0, 4.0, 0.0], [0.0, 0.0, 0.0, 0.0]),
-                 3: packet(3, [-3.5, 2.1, 4.0, 0.0], [0.0, 0.8, 0.0, 0.0])}  # fmt: skip
+                 3: packet(3, [-5.5, 2.1, 4.0, 0.0], [0.0, 0.8, 0.0, 0.0])}  # fmt: skip
         return agent.tick(k, own, peers, link_alive=True)
 
     guarded = tick(_agent(tmp_path))

@@ -46,7 +46,7 @@ from flightkit import (
     write_yaml,
 )
 
-from companion.config import load_vehicle_config
+from companion.config import PeersConfig, load_vehicle_config
 from companion.geometry import formation_vector, offset_to_dbar
 from companion.peers import TAG_LEN, decode, encode
 from companion.scenario import load_scenario
@@ -301,7 +301,14 @@ class TestThreeVehicles:
             assert d_table.get("unknown_vehicle", 0) == exp["unknown_vehicle"], d_table
             assert d_table.get("future", 0) == exp["future"], d_table
             assert d_table.get("stale", 0) == exp["stale"], d_table
-            assert d_table.get("replay", 0) + d_table.get("old", 0) == exp["replay_or_old"], d_table
+            # a replay of the packet still newest from its sender is a "duplicate", as are the
+            # real packets' own copies (peers.copies, none lost on loopback): those are the
+            # accepted ones times copies - 1, give or take a copy at each end of the window per peer
+            replays = d_table.get("replay", 0) + d_table.get("old", 0)
+            own_copies = (PeersConfig.model_fields["copies"].default - 1) * d_table["accepted"]
+            replayed_newest = d_table.get("duplicate", 0) - own_copies
+            assert replays <= exp["replay_or_old"], d_table
+            assert abs(replays + replayed_newest - exp["replay_or_old"]) <= 2, d_table
             assert d_table["self"] >= exp["self"], d_table
             # the real traffic went on being accepted: two peers, one packet each per tick
             ticks = after["k"] - before[v]["k"]

@@ -181,10 +181,10 @@ class AgentController:
         self._mem = _Memory()
         self._u_max = config.limits.u_max(config.ts)
         self._du_max = config.limits.du_max(config.ts)
-        brake = 0.5 / self._du_max[3] if config.heading_brake and self._du_max[3] > 0 else 0.0
-        du = self._du_max[:3]
-        brake_xyz = np.where(du > 0, 0.5 / np.maximum(du, 1e-12), 0.0)
-        buf[lay["weights"]] = np.concatenate([config.weights.as_array(), [brake], brake_xyz, [config.position_brake]])
+        # 1 / (2a) per input, a its step bound: what a rate r still moves before it is braked to zero is r|r| / (2a)
+        stop = np.where(self._du_max > 0, 0.5 / np.maximum(self._du_max, 1e-12), 0.0)
+        heading = stop[3] if config.heading_brake else 0.0
+        buf[lay["weights"]] = np.concatenate([config.weights.as_array(), [heading], stop[:3], [config.position_brake]])
         nb = shape.n_blocks
         self._starts = np.asarray(shape.block_starts)
         self._block_of = np.repeat(np.arange(nb), shape.blocks)

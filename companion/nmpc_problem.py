@@ -15,7 +15,7 @@ import numpy as np
 # rho_x, rho_y, rho_z, rho_psi, mu, sigma, lambda, heading brake, position brake x, y, z and its weight
 # (see build_nlp)
 N_WEIGHTS = 12
-BRAKE_EPS = 1e-4  # rad per step: smooths |r| in the heading brake term
+BRAKE_EPS = 1e-4  # rad or m per step: smooths |r| in the brake terms
 SOFT_WEIGHT_QUAD = 1e5  # per m^2 of intrusion into a safety radius
 SOFT_WEIGHT_LIN = 1e4  # per m: an exact penalty, so a feasible plan keeps zero slack
 FAR_AWAY = 1.0e4  # where an empty collision slot is parked

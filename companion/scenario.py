@@ -67,6 +67,11 @@ class SolverModel(_Strict):
     solve starts from it (warm), so the plan keeps improving across steps."""
 
     max_iterations: Annotated[int, Field(ge=1, le=MAX_SQP_ITER)] = MAX_SQP_ITER
+    # The two terms the project adds to the paper's cost (README): the heading and the displacement
+    # each vehicle would stop at if it began to brake at the horizon's end. heading_brake false
+    # and position_brake 0 fly the paper's (15)-(16) as written.
+    heading_brake: bool = True
+    position_brake: Annotated[float, Field(ge=0, le=10)] = ControllerConfig.position_brake
 
 
 class YawRateProfile(_Strict):
@@ -187,6 +192,8 @@ class Scenario:
             safe_distance=model.collision.safe_distance_m,
             collision=model.collision.form,
             max_iterations=model.solver.max_iterations,
+            heading_brake=model.solver.heading_brake,
+            position_brake=model.solver.position_brake,
         )
         self._ref_cache = [model.reference.start.q()]
         radius = self.controller.spacing_radius()

@@ -97,3 +97,18 @@ def test_wrong_type_and_not_yaml(configs, tmp_path):
         load_scenario(bad)
     with pytest.raises(ScenarioError, match="mapping"):
         parse_scenario([1, 2])
+
+
+def test_the_paper_law_as_written_is_a_scenario_setting(configs, tmp_path):
+    """solver.heading_brake / solver.position_brake: the project's two added terms, on by default;
+    off, the law is the paper's (15)-(16). A negative weight is refused, naming the field."""
+    from companion.nmpc import ControllerConfig
+
+    sc = load_scenario(configs / "paper_v5.yaml")
+    assert sc.controller.heading_brake and sc.controller.position_brake == ControllerConfig.position_brake > 0
+    data = _paper(configs)
+    data["solver"] = {"heading_brake": False, "position_brake": 0.0}
+    plain = parse_scenario(data, "paper_law.yaml")
+    assert not plain.controller.heading_brake and plain.controller.position_brake == 0.0
+    data["solver"] = {"position_brake": -1.0}
+    assert "solver.position_brake" in _refused(tmp_path, data)

@@ -234,7 +234,7 @@ class FormationAgent:
                 # plan[1:] from now on, its last input held; only the stages the check looks at
                 paths[v] = path_from(q_now, np.vstack([bc.plan[1:], bc.plan[-1:]])[: fs.conflict_stages])
             if fs.conflict_if_stopped:
-                stops[v] = self._stops(pv.packet, k)
+                stops[v] = self._stops(pv.packet, k, bc)
         deadline = fs.solver_deadline_fraction * self.ts
         result = self.controller.solve(own.q, self._mem.u_applied, leader_bc, neighbours, deadline_s=deadline)
         sp, cut = clamp(Setpoint.from_input(result.u0, self.ts), self.cfg.model.limits)
@@ -267,17 +267,18 @@ class FormationAgent:
         times = since_s + self.ts * np.arange(self._stop_stages + 1)
         return braking_path(p0, v0, fs.brake_decel_mps2, fs.brake_delay_s, times)
 
-    def _stops(self, packet: PeerPacket, k: int) -> list[np.ndarray]:
-        """The braking paths of a neighbour whose last packet is `packet`, for a hold that began
-        at any tick since: now (nothing newer came), a tick ago, ... up to the tick after the
-        packet (at most MAX_STOP_STARTS of them, spread over that span), each from where its plan
-        had it then. Stale data is where a hold is missed: at 30 % loss a follower flew at
-        2.4 m/s into a vehicle that had begun to hold two ticks before its last news (0.28 m)."""
+    def _stops(self, packet: PeerPacket, k: int, aligned: Broadcast) -> list[np.ndarray]:
+        """The braking paths of a neighbour whose last packet is `packet` (`aligned`: it as of
+        k - 1, from align), for a hold that began at any tick since: now (nothing newer came), a
+        tick ago, ... up to the tick after the packet (at most MAX_STOP_STARTS of them, spread over
+        that span), each from where its plan had it then. Stale data is where a hold is missed: at
+        30 % loss a follower flew at 2.4 m/s into a vehicle that had begun to hold two ticks
+        before its last news (0.28 m)."""
         late = k - packet.tick
         backs = sorted({round(b) for b in np.linspace(0, late - 1, min(late, MAX_STOP_STARTS))})
         out = []
         for back in backs:
-            bc = align(packet, k - back, self.p)  # as if sent the tick before the hold began
+            bc = aligned if back == 0 else align(packet, k - back, self.p)  # the tick before the hold began
             out.append(self._braking(step(bc.q, bc.plan[0]), step_velocity(bc.q, bc.plan[0], self.ts), back * self.ts))
         return out
 

@@ -230,15 +230,17 @@ def build_report(
                 "per_companion_cores_max": max(t for n, t in cpu.items() if n.startswith("companion")) / window,
                 "sitl_cpu_s": cpu.get("sitl"),
             }
-    sent = {v: (s or {}).get("peer_sent", 0) for v, s in extra["link"].items()}
-    datagrams = {v: (s or {}).get("peer_datagrams_sent", 0) for v, s in extra["link"].items()}
-    for v, s in extra["link"].items():
-        expected = sum(n for o, n in sent.items() if o != v)
-        if s and expected:
-            s["peer_delivery"] = s["peer_accepted"] / expected  # of the others' ticks, the ones we heard
-        expected = sum(n for o, n in datagrams.items() if o != v)
-        if s and expected:
-            s["peer_datagram_delivery"] = s["peer_datagrams_received"] / expected  # what the network let through
+    links = extra["link"]
+    # of the others' ticks, the ones we heard; of their datagrams, the ones the network let through
+    shares = (
+        ("peer_delivery", "peer_accepted", "peer_sent"),
+        ("peer_datagram_delivery", "peer_datagrams_received", "peer_datagrams_sent"),
+    )
+    for share, got, total in shares:
+        for v, s in links.items():
+            expected = sum((o_s or {}).get(total, 0) for o, o_s in links.items() if o != v)
+            if s and expected:
+                s[share] = s[got] / expected
     metrics = write_report(trace, out_dir, figures=figures, extra=extra)
     _atomic_write(out_dir / "report.md", report_markdown(sc, metrics, run or {}).encode())
     return metrics

@@ -165,6 +165,11 @@ def build_nlp(shape: ProblemShape):
     def blk(name):
         return par[sl[name]]
 
+    def in_frame(psi, dx, dy):
+        """An earth-frame horizontal vector seen from heading psi (T(psi) of NDMPC.md)."""
+        c, s = ca.cos(psi), ca.sin(psi)
+        return ca.vertcat(c * dx + s * dy, -s * dx + c * dy)
+
     def move(q, u):
         c, s = ca.cos(q[3]), ca.sin(q[3])
         return ca.vertcat(q[0] + c * u[0] - s * u[1], q[1] + s * u[0] + c * u[1], q[2] + u[2], q[3] + u[3])
@@ -197,9 +202,7 @@ def build_nlp(shape: ProblemShape):
         q = move(q, U[:, h])
         own_path.append(q)
         ql = leader_path[h]
-        c, s = ca.cos(q[3]), ca.sin(q[3])
-        dx, dy = ql[0] - q[0], ql[1] - q[1]
-        d = ca.vertcat(c * dx + s * dy, -s * dx + c * dy, ql[2] - q[2], ql[3] - q[3])
+        d = ca.vertcat(in_frame(q[3], ql[0] - q[0], ql[1] - q[1]), ql[2] - q[2], ql[3] - q[3])
         e = d - d_bar
         residuals += [
             ca.sqrt(rho[0]) * e[0],
@@ -234,8 +237,7 @@ def build_nlp(shape: ProblemShape):
     ql_prev = leader_path[p - 2] if p > 1 else leader_now
     q_prev = own_path[p - 2] if p > 1 else q_self
     rel = [(leader_path[p - 1][i] - q[i]) - (ql_prev[i] - q_prev[i]) for i in range(3)]
-    c0, s0 = ca.cos(q_self[3]), ca.sin(q_self[3])
-    r_xyz = ca.vertcat(c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1], rel[2])
+    r_xyz = ca.vertcat(in_frame(q_self[3], rel[0], rel[1]), rel[2])
     e_stop_xyz = e[:3] + brake_xyz * r_xyz * ca.sqrt(r_xyz * r_xyz + BRAKE_EPS**2)
     for i in range(3):
         residuals.append(ca.sqrt(rho[i] * brake_weight) * e_stop_xyz[i])

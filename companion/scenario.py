@@ -70,7 +70,7 @@ class SolverModel(_Strict):
     # The two terms the project adds to the paper's cost (README): the heading and the displacement
     # each vehicle would stop at if it began to brake at the horizon's end. heading_brake false
     # and position_brake 0 fly the paper's (15)-(16) as written.
-    heading_brake: bool = True
+    heading_brake: bool = ControllerConfig.heading_brake
     position_brake: Annotated[float, Field(ge=0, le=10)] = ControllerConfig.position_brake
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from .nmpc_problem import ParamLayout, ProblemShape, build_nlp
 
-FORMULATION_VERSION = "24"  # bump when build_nlp changes what it generates
+FORMULATION_VERSION = "25"  # bump when build_nlp changes what it generates
 MAX_SQP_ITER = 10
 SQP_TOL = 1e-6
 FUNC = "ndmpc"

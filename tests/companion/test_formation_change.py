@@ -235,7 +235,7 @@ def test_with_older_data_every_tick_since_may_have_begun_a_hold(tmp_path: Path) 
     since, each braking from where its plan had it then (a 30 % loss run: a follower at 2.4 m/s
     into a vehicle that had held two ticks before its last news). Older data: at most
     MAX_STOP_STARTS starts, spread over the span."""
-    from companion.agent import MAX_STOP_STARTS
+    from companion.agent import MAX_STOP_STARTS, align
     from companion.state import PeerPacket
 
     agent = _agent(tmp_path)
@@ -247,14 +247,18 @@ def test_with_older_data_every_tick_since_may_have_begun_a_hold(tmp_path: Path) 
                           1.0, 3, 4, Health.LINK_OK | Health.COMMANDING)  # fmt: skip
 
     stop_run = fs.brake_delay_s + 1.0 / (2 * fs.brake_decel_mps2)  # how far 1 m/s coasts and brakes
-    paths = agent._stops(packet(7), 11)
+
+    def stops(tick: int) -> list[np.ndarray]:
+        return agent._stops(packet(tick), 11, align(packet(tick), 11, agent.p))
+
+    paths = stops(7)
     # a hold from tick 11 - b began at x = 4 - b; now (b s later) it has stopped, but for b = 0
     now = sorted(round(float(p[0][0]), 6) for p in paths)
     assert now == pytest.approx([1 + stop_run, 2 + stop_run, 3 + stop_run, 4.0]), now
     assert all(np.allclose(p[-1][:2], p[-2][:2]) for p in paths)  # each comes to rest
-    fresh = agent._stops(packet(10), 11)
+    fresh = stops(10)
     assert len(fresh) == 1 and fresh[0][0][0] == pytest.approx(1.0)  # data of k-1: a hold from now only
-    old = agent._stops(packet(1), 11)
+    old = stops(1)
     assert len(old) == MAX_STOP_STARTS
 
 
